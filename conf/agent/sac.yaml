@@ -13,5 +13,9 @@ init_scale: 1.0             # initial policy std (before tanh)
 scale_lb: 1.0e-4
 init_weight: 1.0e-3         # last actor layer ~ U(-w, w), zero bias: initial residual mean ~ 0
 reward_scale: 1.0           # multiplies the stored reward (critic targets); logged returns are unscaled
-critic_burn_in: 0
-target_entropy: auto        # "auto" = -6 (TorchRL: minus the action dimension) or a number           # frames before the actor and alpha are updated (critics only until then)
+critic_burn_in: 0           # frames before the actor and alpha are updated (critics only until then)
+target_entropy: auto        # "auto" = -6 (TorchRL: minus the action dimension) or a number
+critic_layer_norm: false    # LayerNorm after each hidden layer of the Q networks (RLPD, Ball et al. 2023)
+gated_only: false           # store only transitions where the gate lets the residual act (beta > 0)
+n_steps: 1                  # n-step TD targets (TorchRL MultiStep over each collected batch); 1 = the paper's TD(0)
+noise_correlation: 0.0      # AR(1) correlation of the collector's exploration noise (0 = SAC's white noise)

@@ -131,6 +131,7 @@ def make_sac_agent(
     init_scale: float = 1.0,
     scale_lb: float = 1e-4,
     init_weight: float = 1e-3,
+    critic_layer_norm: bool = False,
 ) -> tuple[ProbabilisticActor, ValueOperator]:
     """Build the residual actor and one Q network (paper Sec. IV-A: two layers of 128 ReLU units).
 
@@ -146,6 +147,9 @@ def make_sac_agent(
         scale_lb: the lower bound of the standard deviation.
         init_weight: the last actor layer's weights are drawn from ``U(-init_weight, init_weight)`` and its
             bias is zero, so the initial residual mean is within about ``init_weight * ||h||_1`` of 0.
+        critic_layer_norm: a ``LayerNorm`` after each hidden linear layer of the Q network (Ball et al. 2023,
+            RLPD): it bounds how far the critic extrapolates to actions the replay has not seen, the
+            failure in which the actor drives the residual to a corner of its box.
 
     Returns:
         ``(actor, qvalue)``: a :class:`ProbabilisticActor` writing ``action`` (and ``loc``/``scale``), and a
@@ -178,8 +182,13 @@ def make_sac_agent(
         distribution_kwargs={"low": spec.space.low, "high": spec.space.high, "tanh_loc": False},
         return_log_prob=False,
     )
+    norm = {}
+    if critic_layer_norm:
+        norm = {"norm_class": nn.LayerNorm, "norm_kwargs": [{"normalized_shape": h} for h in hidden]}
     qvalue = _DirectWriteValueOperator(
-        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=hidden, activation_class=nn.ReLU),
+        MLP(
+            in_features=obs_dim + act_dim, out_features=1, num_cells=hidden, activation_class=nn.ReLU, **norm
+        ),
         in_keys=[obs_key, "action"],
     )
     return actor, qvalue
@@ -302,6 +311,7 @@ class SACAgent:
         scale_lb: float = 1e-4,
         init_weight: float = 1e-3,
         target_entropy: float | str = "auto",
+        critic_layer_norm: bool = False,
         obs_key: str = "observation",
         deactivate_vmap: bool = False,
     ) -> SACAgent:
@@ -313,6 +323,7 @@ class SACAgent:
             init_scale=init_scale,
             scale_lb=scale_lb,
             init_weight=init_weight,
+            critic_layer_norm=critic_layer_norm,
         )
         loss, updater = make_loss(
             actor,

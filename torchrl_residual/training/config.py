@@ -109,6 +109,7 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _int(cfg, "residual.nominal_steps", 1)
     _num(cfg, "residual.cond_std", 0.0, strict_low=True)
     _bool(cfg, "residual.include_phase")
+    _int(cfg, "residual.hold_steps", 1)
     _num(cfg, "residual.obs_position_scale", 0.0, strict_low=True)
     _num(cfg, "residual.obs_orientation_scale", 0.0, strict_low=True)
 
@@ -163,6 +164,10 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _num(cfg, "agent.init_weight", 0.0)
     _num(cfg, "agent.reward_scale", 0.0, strict_low=True)
     _int(cfg, "agent.critic_burn_in", 0)
+    _bool(cfg, "agent.critic_layer_norm")
+    _bool(cfg, "agent.gated_only")
+    _int(cfg, "agent.n_steps", 1)
+    _num(cfg, "agent.noise_correlation", 0.0, 1.0, strict_high=True)
     if _get(cfg, "agent.target_entropy") != "auto":
         _num(cfg, "agent.target_entropy")
 

@@ -35,8 +35,9 @@ from .checkpoint import (
 from .config import validate_config
 from .envs import fit_nominal, make_training_env
 from .evaluation import evaluate, zero_residual_policy
+from .exploration import CorrelatedExploration, HeldResidual
 from .logging import MetricsHistory, make_logger, plot_learning_curves, plot_promp, write_summary, write_video
-from .replay import make_replay_buffer, prepare_for_replay
+from .replay import decision_transitions, make_replay_buffer, prepare_for_replay
 
 __all__ = ["train", "EVAL_KEYS"]
 
@@ -55,6 +56,7 @@ _AGENT_KEYS = (
     "scale_lb",
     "init_weight",
     "target_entropy",
+    "critic_layer_norm",
 )
 
 
@@ -176,6 +178,8 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     obs_spec = env.observation_spec["observation"]
     act_spec = env.full_action_spec_unbatched["action"]
     agent = SACAgent.build(obs_spec, act_spec, **{k: cfg["agent"][k] for k in _AGENT_KEYS})
+    hold = cfg["residual"]["hold_steps"]
+    eval_policy = HeldResidual(agent.actor, hold)  # the deterministic actor, deciding every `hold` steps
     batch_size = cfg["agent"]["batch_size"]
     rb = make_replay_buffer(batch_size, cfg["agent"]["buffer_size"] or max(total, batch_size))
     frames = updates = episodes = 0
@@ -199,7 +203,7 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
         logger_id = getattr(logger.experiment, "id", None)
 
     def evaluate_now() -> dict:
-        metrics = evaluate(eval_env, agent.actor, ev["episodes"], ev["seed"])
+        metrics = evaluate(eval_env, eval_policy, ev["episodes"], ev["seed"])
         row = {
             "frames": frames,
             "updates": updates,
@@ -243,9 +247,13 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
 
     # ---- loop: collect, extend, update, log, evaluate, checkpoint
     if remaining > 0:
+        behaviour = agent.actor
+        if cfg["agent"]["noise_correlation"] > 0:
+            behaviour = CorrelatedExploration(agent.actor, cfg["agent"]["noise_correlation"])
+        behaviour = HeldResidual(behaviour, hold)
         collector = Collector(
             env,
-            agent.actor,
+            behaviour,
             frames_per_batch=min(fpb, remaining),
             total_frames=remaining,
             init_random_frames=max(0, cfg["collector"]["init_random_frames"] - frames),
@@ -254,7 +262,14 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
         for data in collector:
             n = data.numel()
             frames += n
-            rb.extend(prepare_for_replay(data, act_spec.shape[-1], cfg["agent"]["reward_scale"]))
+            stored = prepare_for_replay(
+                decision_transitions(data, cfg["agent"]["gamma"], cfg["agent"]["n_steps"], hold),
+                act_spec.shape[-1],
+                cfg["agent"]["reward_scale"],
+                cfg["agent"]["gated_only"],
+            )
+            if stored.shape[0]:
+                rb.extend(stored)
 
             losses = None
             # one update per frame collected after the initial init_random_frames (utd_ratio per frame)
@@ -311,7 +326,7 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
         updates,
         t_start,
         nominal,
-        agent.actor,
+        eval_policy,
         eval_env,
         extra={"episodes": episodes, "alpha": last_train.get("train/alpha")},
     )

@@ -1,0 +1,143 @@
+"""Options of the residual SAC learner: n-step targets, gated-only replay, exploration, LayerNorm."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from torchrl_residual.training.agent import SACAgent, make_sac_agent
+from torchrl_residual.training.exploration import CorrelatedExploration
+from torchrl_residual.training.replay import n_step_returns, prepare_for_replay
+
+
+def _trajectory(T: int = 8, terminal: int | None = 4) -> TensorDict:
+    """Observations 0..T-1, rewards r_t = t, one termination at ``terminal``."""
+    term = torch.zeros(T, 1, dtype=torch.bool)
+    if terminal is not None:
+        term[terminal] = True
+    return TensorDict(
+        {
+            "observation": torch.arange(T, dtype=torch.float32).unsqueeze(-1),
+            "action": torch.zeros(T, 6),
+            "beta": (torch.arange(T) >= 2).float().unsqueeze(-1),
+            "next": {
+                "observation": torch.arange(1, T + 1, dtype=torch.float32).unsqueeze(-1),
+                "reward": torch.arange(T, dtype=torch.float32).unsqueeze(-1),
+                "done": term.clone(),
+                "terminated": term.clone(),
+                "truncated": torch.zeros(T, 1, dtype=torch.bool),
+            },
+        },
+        batch_size=[T],
+    )
+
+
+def test_n_step_returns_sum_discounted_rewards_and_stop_at_the_termination():
+    data = _trajectory()
+    out = n_step_returns(data, gamma=0.5, n_steps=3)
+    # t = 0: 0 + 0.5 * 1 + 0.25 * 2; t = 2 reaches the termination at 4; t = 5..7 stop at the batch end
+    expected = torch.tensor([1.0, 2.75, 4.5, 5.0, 4.0, 9.75, 9.5, 7.0])
+    torch.testing.assert_close(out["next", "reward"].squeeze(-1), expected)
+    next_obs = torch.tensor([3.0, 4, 5, 5, 5, 8, 8, 8])
+    torch.testing.assert_close(out["next", "observation"].squeeze(-1), next_obs)
+    assert out["steps_to_next_obs"].reshape(-1).tolist() == [3, 3, 3, 2, 1, 3, 2, 1]
+    # a window that reaches the insertion does not bootstrap from the terminal observation
+    assert out["next", "terminated"].squeeze(-1).tolist() == [0, 0, 1, 1, 1, 0, 0, 0]
+    assert torch.equal(data["next", "reward"].squeeze(-1), torch.arange(8.0))  # the input is left alone
+
+
+def test_one_step_returns_are_the_identity_and_bad_n_fails():
+    data = _trajectory()
+    assert n_step_returns(data, 0.99, 1) is data
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="n_steps"):
+            n_step_returns(data, 0.99, bad)
+
+
+def test_n_step_target_uses_gamma_to_the_steps_taken():
+    """SACLoss's TD(0) estimator discounts the bootstrap by gamma ** steps_to_next_obs."""
+    agent = SACAgent.build(1, Bounded(-1.0, 1.0, shape=(6,)), hidden=(8, 8), gamma=0.5)
+    data = n_step_returns(_trajectory(), 0.5, 3)
+    next_value = torch.full((8, 1), 10.0)
+    target = agent.loss.value_estimator.value_estimate(data, next_value=next_value)
+    steps = data["steps_to_next_obs"].reshape(-1, 1).float()
+    alive = (~data["next", "terminated"]).float()
+    torch.testing.assert_close(target, data["next", "reward"] + 0.5**steps * 10.0 * alive)
+
+
+def test_gated_only_keeps_the_transitions_where_the_residual_acts():
+    stored = prepare_for_replay(_trajectory(), 6, gated_only=True)
+    assert stored["observation"].squeeze(-1).tolist() == [2.0, 3, 4, 5, 6, 7]
+    with pytest.raises(ValueError, match="beta"):
+        prepare_for_replay(_trajectory().exclude("beta"), 6, gated_only=True)
+
+
+def test_correlated_exploration_has_the_actor_marginal_and_the_asked_correlation():
+    torch.manual_seed(0)
+    actor, _ = make_sac_agent(3, Bounded(-1.0, 1.0, shape=(6,)), init_scale=1.0)
+    policy = CorrelatedExploration(actor, rho=0.8)
+    pre = []
+    for t in range(4000):
+        td = TensorDict({"observation": torch.zeros(3), "step_count": torch.tensor([t % 200])}, [])
+        pre.append(torch.atanh(policy(td)["action"].clamp(-1 + 1e-6, 1 - 1e-6)))
+    pre = torch.stack(pre)  # [T, 6], pre-tanh: loc ~ 0, scale = init_scale = 1
+    assert pre.std(0).sub(1.0).abs().max() < 0.12  # marginal N(loc, scale^2): still a sample of the policy
+    lag1 = torch.stack([torch.corrcoef(torch.stack([pre[:-1, i], pre[1:, i]]))[0, 1] for i in range(6)])
+    assert lag1.sub(0.8).abs().max() < 0.06
+    with set_exploration_type(ExplorationType.DETERMINISTIC):  # evaluation: the actor's mean
+        td = TensorDict({"observation": torch.zeros(3), "step_count": torch.tensor([5])}, [])
+        torch.testing.assert_close(policy(td.clone())["action"], actor(td.clone())["action"])
+    with pytest.raises(ValueError, match="rho"):
+        CorrelatedExploration(actor, rho=1.0)
+
+
+def test_correlated_exploration_redraws_the_noise_at_episode_starts():
+    torch.manual_seed(1)
+    actor, _ = make_sac_agent(3, Bounded(-1.0, 1.0, shape=(6,)))
+    policy = CorrelatedExploration(actor, rho=0.999)
+    obs = torch.zeros(2, 3)
+    first = policy(TensorDict({"observation": obs, "step_count": torch.tensor([[0], [0]])}, [2]))["action"]
+    kept = policy(TensorDict({"observation": obs, "step_count": torch.tensor([[1], [0]])}, [2]))["action"]
+    assert (kept[0] - first[0]).abs().max() < 0.15  # env 0 continues its noise
+    assert (kept[1] - first[1]).abs().max() > 0.15  # env 1 was reset: fresh noise
+
+
+def test_critic_layer_norm_adds_one_layer_norm_per_hidden_layer():
+    _, plain = make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)))
+    _, normed = make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)), critic_layer_norm=True)
+    assert not any(isinstance(m, nn.LayerNorm) for m in plain.modules())
+    assert [m.normalized_shape for m in normed.modules() if isinstance(m, nn.LayerNorm)] == [(128,), (128,)]
+
+
+def test_held_residual_decides_every_k_steps_and_redecides_at_episode_starts():
+    from torchrl_residual.training.exploration import HeldResidual
+
+    torch.manual_seed(0)
+    actor, _ = make_sac_agent(3, Bounded(-1.0, 1.0, shape=(6,)), init_scale=1.0)
+    policy = HeldResidual(actor, hold_steps=3)
+    actions = []
+    with set_exploration_type(ExplorationType.RANDOM):  # the same observation: only the sample changes
+        for step in [0, 1, 2, 3, 4, 0, 1]:  # an episode ends after step 4
+            td = TensorDict({"observation": torch.zeros(3), "step_count": torch.tensor([step])}, [])
+            actions.append(policy(td)["action"])
+    same = [bool(torch.equal(actions[i], actions[i - 1])) for i in range(1, len(actions))]
+    assert same == [True, True, False, True, False, True]  # new decisions at steps 3 and 0 only
+    with pytest.raises(ValueError, match="hold_steps"):
+        HeldResidual(actor, hold_steps=0)
+
+
+def test_decision_transitions_keep_the_decision_steps_with_k_step_returns():
+    from torchrl_residual.training.replay import decision_transitions
+
+    data = _trajectory(terminal=None)
+    data.set("step_count", torch.arange(8).unsqueeze(-1))
+    out = decision_transitions(data, gamma=0.5, n_steps=1, hold_steps=3)
+    assert out["step_count"].reshape(-1).tolist() == [0, 3, 6]
+    # r_t = t: 0 + 0.5 * 1 + 0.25 * 2, 3 + 0.5 * 4 + 0.25 * 5, and 6 + 0.5 * 7 where the batch ends
+    torch.testing.assert_close(out["next", "reward"].reshape(-1), torch.tensor([1.0, 6.25, 9.5]))
+    torch.testing.assert_close(out["next", "observation"].reshape(-1), torch.tensor([3.0, 6.0, 8.0]))
+    assert decision_transitions(data, 0.5, 1, 1)["step_count"].numel() == 8
