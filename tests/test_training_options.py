@@ -141,3 +141,40 @@ def test_decision_transitions_keep_the_decision_steps_with_k_step_returns():
     torch.testing.assert_close(out["next", "reward"].reshape(-1), torch.tensor([1.0, 6.25, 9.5]))
     torch.testing.assert_close(out["next", "observation"].reshape(-1), torch.tensor([3.0, 6.0, 8.0]))
     assert decision_transitions(data, 0.5, 1, 1)["step_count"].numel() == 8
+
+
+def _sac_batch(n: int = 100) -> TensorDict:
+    return TensorDict(
+        {
+            "observation": torch.randn(n, 8),
+            "action": torch.rand(n, 6) * 2 - 1,
+            "next": {
+                "observation": torch.randn(n, 8),
+                "reward": torch.randn(n, 1),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )
+
+
+def test_actor_ema_is_a_polyak_average_of_the_actor_weights_and_is_checkpointed():
+    torch.manual_seed(0)
+    agent = SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), actor_ema=0.1)
+    assert agent.eval_actor is not agent.actor
+    before = TensorDict.from_module(agent.eval_actor).clone()
+    agent.update(_sac_batch())
+    live, ema = TensorDict.from_module(agent.actor), TensorDict.from_module(agent.eval_actor)
+    for key in live.keys(True, True):
+        torch.testing.assert_close(ema[key], 0.9 * before[key] + 0.1 * live[key])
+    assert not torch.equal(ema[key], live[key])
+    restored = SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), actor_ema=0.1)
+    restored.load_state_dict(agent.state_dict())
+    assert (TensorDict.from_module(restored.eval_actor) == ema).all()
+    plain = SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)))
+    assert plain.eval_actor is plain.actor and "eval_actor" not in plain.state_dict()
+    with pytest.raises(ValueError, match="eval_actor"):
+        restored.load_state_dict(plain.state_dict())
+    with pytest.raises(ValueError, match="actor_ema"):
+        SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), actor_ema=1.0)

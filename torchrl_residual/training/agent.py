@@ -17,12 +17,13 @@ the same update as three Adams with one step call.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
@@ -292,6 +293,27 @@ class SACAgent:
     loss: SACLoss
     target_updater: SoftUpdate
     optimizer: torch.optim.Optimizer
+    actor_ema: float = 0.0
+    eval_actor: ProbabilisticActor | None = None
+
+    def __post_init__(self):
+        if not 0.0 <= self.actor_ema < 1.0:
+            raise ValueError(f"actor_ema: expected a Polyak factor in [0, 1), got {self.actor_ema!r}")
+        if self.eval_actor is None:
+            self.eval_actor = copy.deepcopy(self.actor) if self.actor_ema > 0 else self.actor
+        self._ema_leaves = None
+
+    def _ema_step(self) -> None:
+        """``eval_actor <- (1 - actor_ema) eval_actor + actor_ema actor`` (Polyak average of the weights)."""
+        if self.eval_actor is self.actor:
+            return
+        if self._ema_leaves is None:
+            live = TensorDict.from_module(self.actor).flatten_keys()
+            ema = TensorDict.from_module(self.eval_actor).flatten_keys()
+            keys = sorted(live.keys())
+            self._ema_leaves = ([ema[k].data for k in keys], [live[k].data for k in keys])
+        targets, sources = self._ema_leaves
+        torch._foreach_lerp_(targets, sources, self.actor_ema)
 
     @classmethod
     def build(
@@ -312,9 +334,12 @@ class SACAgent:
         init_weight: float = 1e-3,
         target_entropy: float | str = "auto",
         critic_layer_norm: bool = False,
+        actor_ema: float = 0.0,
         obs_key: str = "observation",
         deactivate_vmap: bool = False,
     ) -> SACAgent:
+        """Actor, twin critics, loss, Polyak target update and Adam; ``actor_ema > 0`` also keeps a Polyak
+        average of the actor's weights (``eval_actor``, the policy that is evaluated and deployed)."""
         actor, qvalue = make_sac_agent(
             observation,
             action_spec,
@@ -336,16 +361,26 @@ class SACAgent:
             deactivate_vmap=deactivate_vmap,
         )
         optimizer = make_optimizer(loss, lr_actor=lr_actor, lr_critic=lr_critic, lr_alpha=lr_alpha)
-        return cls(actor, qvalue, loss, updater, optimizer)
+        return cls(actor, qvalue, loss, updater, optimizer, actor_ema=actor_ema)
 
     def update(self, batch: TensorDictBase, train_actor: bool = True) -> TensorDictBase:
-        """One SAC update, see :func:`update`."""
-        return update(batch, self.loss, self.optimizer, self.target_updater, train_actor)
+        """One SAC update, see :func:`update`, then the actor average (when ``actor_ema > 0``)."""
+        out = update(batch, self.loss, self.optimizer, self.target_updater, train_actor)
+        if train_actor:
+            self._ema_step()
+        return out
 
     def state_dict(self) -> dict:
-        """Loss module (actor, critics, target nets, log alpha) and optimiser state."""
-        return {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict()}
+        """Loss module (actor, critics, target nets, log alpha), optimiser state and the actor average."""
+        state = {"loss": self.loss.state_dict(), "optimizer": self.optimizer.state_dict()}
+        if self.eval_actor is not self.actor:
+            state["eval_actor"] = self.eval_actor.state_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.loss.load_state_dict(state["loss"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if self.eval_actor is not self.actor:
+            if "eval_actor" not in state:
+                raise ValueError("agent state: actor_ema > 0 but the checkpoint has no 'eval_actor'")
+            self.eval_actor.load_state_dict(state["eval_actor"])

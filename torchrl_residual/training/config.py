@@ -167,6 +167,7 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _bool(cfg, "agent.critic_layer_norm")
     _bool(cfg, "agent.gated_only")
     _int(cfg, "agent.n_steps", 1)
+    _num(cfg, "agent.actor_ema", 0.0, 1.0, strict_high=True)
     _num(cfg, "agent.noise_correlation", 0.0, 1.0, strict_high=True)
     if _get(cfg, "agent.target_entropy") != "auto":
         _num(cfg, "agent.target_entropy")

@@ -57,6 +57,7 @@ _AGENT_KEYS = (
     "init_weight",
     "target_entropy",
     "critic_layer_norm",
+    "actor_ema",
 )
 
 
@@ -179,7 +180,7 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     act_spec = env.full_action_spec_unbatched["action"]
     agent = SACAgent.build(obs_spec, act_spec, **{k: cfg["agent"][k] for k in _AGENT_KEYS})
     hold = cfg["residual"]["hold_steps"]
-    eval_policy = HeldResidual(agent.actor, hold)  # the deterministic actor, deciding every `hold` steps
+    eval_policy = HeldResidual(agent.eval_actor, hold)  # the deterministic actor, deciding every `hold` steps
     batch_size = cfg["agent"]["batch_size"]
     rb = make_replay_buffer(batch_size, cfg["agent"]["buffer_size"] or max(total, batch_size))
     frames = updates = episodes = 0
