@@ -178,3 +178,40 @@ def test_actor_ema_is_a_polyak_average_of_the_actor_weights_and_is_checkpointed(
         restored.load_state_dict(plain.state_dict())
     with pytest.raises(ValueError, match="actor_ema"):
         SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), actor_ema=1.0)
+
+
+def test_extra_observation_poses_are_appended_and_normalised_around_the_goal():
+    from test_training import _cfg, _toy_env
+
+    from torchrl_residual.training.config import validate_config
+
+    _, env = _toy_env("adaptation=always", "residual.extra_obs_poses=[nominal_pose]")
+    td = env.rollout(5)
+    goal = torch.tensor([0, 0, 0, 1, 0, 0, 0.0])  # toy env: identity goal, no grasp
+    assert td["observation"].shape[-1] == 15  # ee_pose, nominal_pose, phase
+    nominal = td["nominal_pose"]
+    expected = torch.cat([(nominal[:, :3] - goal[:3]) / 0.01, (nominal[:, 3:] - goal[3:]) / 0.01], -1)
+    torch.testing.assert_close(td["observation"][:, 7:14], expected)
+    torch.testing.assert_close(td["observation"][:, 14], td["phase"][:, 0])
+    with pytest.raises(ValueError, match="residual.extra_obs_poses"):
+        validate_config(_cfg("env=toy", "residual.extra_obs_poses=[interest_pose]"))
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("agent.n_steps=0", "agent.n_steps"),
+        ("agent.noise_correlation=1.0", "agent.noise_correlation"),
+        ("agent.actor_ema=-0.1", "agent.actor_ema"),
+        ("agent.gated_only=3", "agent.gated_only"),
+        ("agent.critic_layer_norm=maybe", "agent.critic_layer_norm"),
+        ("residual.hold_steps=0", "residual.hold_steps"),
+    ],
+)
+def test_option_validation_names_the_key(override, key):
+    from test_training import _cfg
+
+    from torchrl_residual.training.config import validate_config
+
+    with pytest.raises(ValueError, match=key.replace(".", r"\.")):
+        validate_config(_cfg("env=toy", override))

@@ -110,6 +110,16 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _num(cfg, "residual.cond_std", 0.0, strict_low=True)
     _bool(cfg, "residual.include_phase")
     _int(cfg, "residual.hold_steps", 1)
+    extra = _get(cfg, "residual.extra_obs_poses")
+    allowed = ("nominal_pose", "env_action")
+    if (
+        not isinstance(extra, (list, tuple))
+        or any(k not in allowed for k in extra)
+        or len(set(extra)) < len(extra)
+    ):
+        raise ValueError(
+            f"residual.extra_obs_poses: expected distinct keys from {list(allowed)}, got {extra!r}"
+        )
     _num(cfg, "residual.obs_position_scale", 0.0, strict_low=True)
     _num(cfg, "residual.obs_orientation_scale", 0.0, strict_low=True)
 

@@ -114,7 +114,15 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
     composition = PoseComposition(
         max_delta_pos=float(res["max_delta_pos"]), max_delta_rot=float(res["max_delta_rot"])
     )
-    env = make_residual_env(base, prompnominal, gate, composition, include_phase=bool(res["include_phase"]))
+    pose_keys = ("ee_pose", *res.get("extra_obs_poses", ()))
+    env = make_residual_env(
+        base,
+        prompnominal,
+        gate,
+        composition,
+        policy_obs_keys=pose_keys,
+        include_phase=bool(res["include_phase"]),
+    )
     env.append_transform(_observation_norm(base, grasp, res, env.observation_spec["observation"].shape[-1]))
     env.set_seed(seed)
     return env
@@ -134,7 +142,8 @@ def _observation_norm(base, grasp, res: dict, obs_dim: int) -> ObservationNorm:
     ee_goal = goal if grasp is None else pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
     loc = torch.zeros(obs_dim)
     scale = torch.ones(obs_dim)
-    loc[:7] = ee_goal
-    scale[:3] = float(res["obs_position_scale"])
-    scale[3:7] = float(res["obs_orientation_scale"])
+    for i in range(1 + len(res.get("extra_obs_poses", ()))):  # each 7-D pose block, around the same goal
+        loc[7 * i : 7 * i + 7] = ee_goal
+        scale[7 * i : 7 * i + 3] = float(res["obs_position_scale"])
+        scale[7 * i + 3 : 7 * i + 7] = float(res["obs_orientation_scale"])
     return ObservationNorm(loc=loc, scale=scale, in_keys=["observation"], standard_normal=True)
