@@ -96,7 +96,12 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
         a ``TransformedEnv`` whose agent-side action is the 6-D residual and whose ``observation`` is
         ``ee_pose`` (+ ``phase`` with ``residual.include_phase``).
     """
-    from torchrl_residual.transforms import PoseComposition, ProMPNominal, make_residual_env
+    from torchrl_residual.transforms import (
+        IntegratedResidual,
+        PoseComposition,
+        ProMPNominal,
+        make_residual_env,
+    )
 
     res = cfg["residual"]
     base = _base_env(cfg, seed, from_pixels=video)
@@ -122,6 +127,7 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
         composition,
         policy_obs_keys=pose_keys,
         include_phase=bool(res["include_phase"]),
+        integrator=None if res.get("rate") is None else IntegratedResidual(float(res["rate"])),
     )
     env.append_transform(_observation_norm(base, grasp, res, env.observation_spec["observation"].shape[-1]))
     env.set_seed(seed)

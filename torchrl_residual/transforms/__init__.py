@@ -9,6 +9,7 @@ residual in [-1, 1] to the env action. :func:`make_residual_env` stacks them. Se
 from .composition import PoseComposition, ResidualAction
 from .factory import make_residual_env
 from .gates import AlwaysOnGate, DelayedGate, DistanceGate, Gate, NominalOnlyGate, TimeGate, VarianceGate
+from .integration import IntegratedResidual
 from .nominal import NominalPolicy, ProMPNominal, chi2_quantile
 
 __all__ = [
@@ -23,6 +24,7 @@ __all__ = [
     "DelayedGate",
     "PoseComposition",
     "ResidualAction",
+    "IntegratedResidual",
     "make_residual_env",
     "chi2_quantile",
 ]

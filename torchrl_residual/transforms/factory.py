@@ -29,6 +29,7 @@ def make_residual_env(
     step_count_key: str = "step_count",
     max_steps: int | None = None,
     reward_sum: bool = True,
+    integrator: Transform | None = None,
 ) -> TransformedEnv:
     """Stack nominal, gate and composition on ``env`` in the order the data flow needs.
 
@@ -52,6 +53,8 @@ def make_residual_env(
         include_phase: append the nominal's ``phase`` to the agent's observation.
         max_steps: truncation of the added ``StepCounter``.
         reward_sum: add ``RewardSum`` (``episode_reward``).
+        integrator: an :class:`~torchrl_residual.transforms.IntegratedResidual` placed right after the
+            composition (its inverse runs first); its held residual joins the agent's observation.
 
     Raises:
         ValueError: on an empty ``policy_obs_keys`` or keys absent from the stacked env's observation spec.
@@ -67,8 +70,11 @@ def make_residual_env(
     if gate is not None:
         transforms.append(gate)
     transforms.append(composition)
+    if integrator is not None:
+        transforms.append(integrator)
     out = TransformedEnv(env, Compose(*transforms))
-    obs_keys = list(policy_obs_keys) + ([phase_key] if include_phase else [])
+    obs_keys = list(policy_obs_keys) + ([integrator.state_key] if integrator is not None else [])
+    obs_keys += [phase_key] if include_phase else []
     available = set(out.full_observation_spec.keys(True, True))
     missing = [key for key in obs_keys if key not in available]
     if missing:
