@@ -13,7 +13,9 @@ envs are stepped alternately, step by step, and every step is timed; the overhea
 the median step times (microseconds per ``step_and_maybe_reset`` call, one batched policy step) and its
 fraction of the bare step; the median of the paired per-step differences is printed too. The toy env
 (``torchrl_residual.testing.PoseLagEnv``) is measured at batch 1 and 64; the Panda env
-(``torchrl_residual.envs.make_env``) at batch 1 if it imports (``--no-panda`` skips it).
+(``torchrl_residual.envs.make_env``) at batch 1 if it imports (``--no-panda`` skips it), together with the
+floor set by TorchRL's machinery: the same five-transform ``TransformedEnv`` whose nominal, gate and
+composition are no-ops (``panda_batch_1_empty_skeleton``).
 
     .venv/bin/python benchmarks/transforms.py [--steps 200] [--repeats 7] [--no-panda]
 """
@@ -30,9 +32,42 @@ import warnings
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
+from torchrl.envs import CatTensors, Compose, RewardSum, TransformedEnv  # noqa: E402
+from torchrl.envs.transforms import Transform  # noqa: E402
 
 from torchrl_residual.testing import PoseLagEnv, synthetic_promp  # noqa: E402
 from torchrl_residual.transforms import PoseComposition, ProMPNominal, VarianceGate, make_residual_env  # noqa: E402
+
+
+class _Noop(Transform):
+    """A transform that does nothing: the skeleton's stand-in for nominal, gate and composition."""
+
+    def __init__(self, inverse: bool = False):
+        keys = ["action"] if inverse else []
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=keys, out_keys_inv=keys)
+
+    def _call(self, next_tensordict):
+        return next_tensordict
+
+    def _inv_call(self, tensordict):
+        return tensordict
+
+    def _reset(self, tensordict, tensordict_reset):
+        return tensordict_reset
+
+
+def _skeleton(env):
+    """The stack's TorchRL machinery alone: same number of transforms, the three residual ones no-ops."""
+    return TransformedEnv(
+        env,
+        Compose(
+            _Noop(),
+            _Noop(),
+            _Noop(inverse=True),
+            CatTensors(in_keys=["ee_pose"], out_key="observation", del_keys=False),
+            RewardSum(),
+        ),
+    )
 
 
 def _stack(env, promp, orientation):
@@ -54,21 +89,23 @@ def _paired_steps_us(stacked, bare, steps: int, seed: int) -> tuple[list[float],
     dtype = bare.full_action_spec["action"].dtype
     clock = time.perf_counter
     stacked_us, bare_us = [], []
+    skeleton = "env_action" not in stacked.observation_spec.keys()  # the skeleton: hold the current pose
     for _ in range(steps):
-        td_s.set("action", zero)
+        td_s.set("action", td_s.get("ee_pose").to(dtype) if skeleton else zero)
         start = clock()
         out, td_s = stacked.step_and_maybe_reset(td_s)
         stacked_us.append((clock() - start) * 1e6)
-        td_b.set("action", out.get(("next", "env_action")).to(dtype))
+        sent = out.get("action") if skeleton else out.get(("next", "env_action"))
+        td_b.set("action", sent.to(dtype))
         start = clock()
         _, td_b = bare.step_and_maybe_reset(td_b)
         bare_us.append((clock() - start) * 1e6)
     return stacked_us, bare_us
 
 
-def _measure(make_bare, steps, repeats, promp, orientation):
+def _measure(make_bare, steps, repeats, promp, orientation, skeleton: bool = False):
     bare = make_bare()
-    stacked = _stack(make_bare(), promp, orientation)
+    stacked = _skeleton(make_bare()) if skeleton else _stack(make_bare(), promp, orientation)
     _paired_steps_us(stacked, bare, 10, 0)  # warm-up
     stacked_t, bare_t = [], []
     for seed in range(repeats):
@@ -115,6 +152,9 @@ def main() -> None:
             steps = max(20, args.steps // 4)
             results["panda_batch_1"] = _measure(
                 lambda: make_env(seed=0), steps, args.repeats, promp, orientation
+            )
+            results["panda_batch_1_empty_skeleton"] = _measure(
+                lambda: make_env(seed=0), steps, args.repeats, promp, orientation, skeleton=True
             )
     print(json.dumps(results, indent=2))
 
