@@ -215,3 +215,23 @@ def test_option_validation_names_the_key(override, key):
 
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):
         validate_config(_cfg("env=toy", override))
+
+
+def test_dueling_critic_splits_state_value_and_action_advantage():
+    from torchrl_residual.training.agent import DuelingQ
+
+    torch.manual_seed(0)
+    _, qvalue = make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)), critic="dueling")
+    net = qvalue.module
+    assert isinstance(net, DuelingQ)
+    obs = torch.randn(5, 8)
+    q0 = qvalue(TensorDict({"observation": obs, "action": torch.zeros(5, 6)}, [5]))["state_action_value"]
+    torch.testing.assert_close(q0, net.value(obs))  # Q(s, 0) = V(s)
+    action = torch.rand(5, 6, requires_grad=True)
+    grad_a = torch.autograd.grad(net(obs, action).sum(), action)[0]
+    with torch.no_grad():  # changing V leaves dQ/da unchanged
+        for p in net.value.parameters():
+            p.add_(1.0)
+    torch.testing.assert_close(torch.autograd.grad(net(obs, action).sum(), action)[0], grad_a)
+    with pytest.raises(ValueError, match="critic"):
+        make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)), critic="quadratic")

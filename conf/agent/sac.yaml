@@ -20,3 +20,4 @@ gated_only: false           # store only transitions where the gate lets the res
 n_steps: 1                  # n-step TD targets (TorchRL MultiStep over each collected batch); 1 = the paper's TD(0)
 noise_correlation: 0.0      # AR(1) correlation of the collector's exploration noise (0 = SAC's white noise)
 actor_ema: 0.0              # > 0: evaluate (and deploy) a Polyak average of the actor's weights with this factor
+critic: mlp                 # mlp (the paper's) | dueling: Q = V(s) + A(s, a) - A(s, 0)

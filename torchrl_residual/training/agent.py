@@ -30,7 +30,15 @@ from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
-__all__ = ["SACAgent", "ForeachSoftUpdate", "make_sac_agent", "make_loss", "make_optimizer", "update"]
+__all__ = [
+    "SACAgent",
+    "DuelingQ",
+    "ForeachSoftUpdate",
+    "make_sac_agent",
+    "make_loss",
+    "make_optimizer",
+    "update",
+]
 
 
 class _DirectWriteModule(TensorDictModule):
@@ -89,6 +97,28 @@ class ForeachSoftUpdate(SoftUpdate):
         torch._foreach_lerp_(targets, sources, 1.0 - self.eps)
 
 
+class DuelingQ(nn.Module):
+    """``Q(s, a) = V(s) + A(s, a) - A(s, 0)``: the action-dependent part has its own network, 0 at ``a = 0``.
+
+    With a plain MLP over ``[s, a]`` the critic's fitting error in the state direction (Q varies by
+    hundreds across states) leaks into ``dQ/da``, which is all the actor reads; here ``V`` carries the state
+    dependence and the actor's gradient comes from ``A`` alone. Both are MLPs with the given hidden widths.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: Sequence[int]):
+        super().__init__()
+        cells = list(hidden)
+        self.value = MLP(in_features=obs_dim, out_features=1, num_cells=cells, activation_class=nn.ReLU)
+        self.advantage = MLP(
+            in_features=obs_dim + act_dim, out_features=1, num_cells=cells, activation_class=nn.ReLU
+        )
+
+    def forward(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        zero = torch.zeros_like(action)
+        advantage = self.advantage(torch.cat([observation, action], -1))
+        return self.value(observation) + advantage - self.advantage(torch.cat([observation, zero], -1))
+
+
 def _obs_dim(observation: int | TensorSpec | Composite, obs_key: str) -> int:
     """Width of the policy observation from an int, a leaf spec or a Composite holding ``obs_key``."""
     if isinstance(observation, Composite):
@@ -133,6 +163,7 @@ def make_sac_agent(
     scale_lb: float = 1e-4,
     init_weight: float = 1e-3,
     critic_layer_norm: bool = False,
+    critic: str = "mlp",
 ) -> tuple[ProbabilisticActor, ValueOperator]:
     """Build the residual actor and one Q network (paper Sec. IV-A: two layers of 128 ReLU units).
 
@@ -148,6 +179,7 @@ def make_sac_agent(
         scale_lb: the lower bound of the standard deviation.
         init_weight: the last actor layer's weights are drawn from ``U(-init_weight, init_weight)`` and its
             bias is zero, so the initial residual mean is within about ``init_weight * ||h||_1`` of 0.
+        critic: ``"mlp"`` (the paper's MLP over ``[s, a]``) or ``"dueling"`` (:class:`DuelingQ`).
         critic_layer_norm: a ``LayerNorm`` after each hidden linear layer of the Q network (Ball et al. 2023,
             RLPD): it bounds how far the critic extrapolates to actions the replay has not seen, the
             failure in which the actor drives the residual to a corner of its box.
@@ -183,6 +215,13 @@ def make_sac_agent(
         distribution_kwargs={"low": spec.space.low, "high": spec.space.high, "tanh_loc": False},
         return_log_prob=False,
     )
+    if critic not in ("mlp", "dueling"):
+        raise ValueError(f"critic: expected 'mlp' or 'dueling', got {critic!r}")
+    if critic == "dueling":
+        if critic_layer_norm:
+            raise ValueError("critic_layer_norm: only for the 'mlp' critic")
+        dueling = DuelingQ(obs_dim, act_dim, hidden)
+        return actor, _DirectWriteValueOperator(dueling, in_keys=[obs_key, "action"])
     norm = {}
     if critic_layer_norm:
         norm = {"norm_class": nn.LayerNorm, "norm_kwargs": [{"normalized_shape": h} for h in hidden]}
@@ -334,6 +373,7 @@ class SACAgent:
         init_weight: float = 1e-3,
         target_entropy: float | str = "auto",
         critic_layer_norm: bool = False,
+        critic: str = "mlp",
         actor_ema: float = 0.0,
         obs_key: str = "observation",
         deactivate_vmap: bool = False,
@@ -349,6 +389,7 @@ class SACAgent:
             scale_lb=scale_lb,
             init_weight=init_weight,
             critic_layer_norm=critic_layer_norm,
+            critic=critic,
         )
         loss, updater = make_loss(
             actor,

@@ -177,6 +177,7 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _num(cfg, "agent.reward_scale", 0.0, strict_low=True)
     _int(cfg, "agent.critic_burn_in", 0)
     _bool(cfg, "agent.critic_layer_norm")
+    _choice(cfg, "agent.critic", ("mlp", "dueling"))
     _bool(cfg, "agent.gated_only")
     _int(cfg, "agent.n_steps", 1)
     _num(cfg, "agent.actor_ema", 0.0, 1.0, strict_high=True)

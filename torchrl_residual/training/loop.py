@@ -58,6 +58,7 @@ _AGENT_KEYS = (
     "target_entropy",
     "critic_layer_norm",
     "actor_ema",
+    "critic",
 )
 
 
