@@ -1,0 +1,51 @@
+"""Scripted reference residuals: the feedback law's values and the CLI on the toy env."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_residual.geometry import axis_angle_to_quat
+from torchrl_residual.training.scripted import constant_residual, feedback_residual, main
+
+
+def _toy_env():
+    from test_training import _toy_env as make
+
+    return make("adaptation=always", "residual.max_delta_pos=0.01", "residual.max_delta_rot=0.1")[1]
+
+
+def test_feedback_residual_is_the_proportional_law_on_the_goal_error():
+    env = _toy_env()  # goal: identity pose at the origin; observation = (ee_pose - goal) / 0.01
+    policy = feedback_residual(env, gains=(2.0, 0.5))
+    q = axis_angle_to_quat(torch.tensor([0.0, 0.0, 0.04]))  # 0.04 rad about z
+    pose = torch.cat([torch.tensor([0.002, -0.001, 0.004]), q])
+    observation = torch.cat([(pose - torch.tensor([0, 0, 0, 1.0, 0, 0, 0])) / 0.01, torch.tensor([0.5])])
+    action = policy(TensorDict({"observation": observation}, []))["action"]
+    expected_pos = -2.0 * torch.tensor([0.002, -0.001, 0.004]) / 0.01
+    expected_rot = 0.5 * torch.tensor([0.0, 0.0, -0.04]) / 0.1  # rotate back towards the goal
+    torch.testing.assert_close(action, torch.cat([expected_pos, expected_rot]), atol=1e-5, rtol=1e-4)
+    far = observation.clone()
+    far[0] = 5.0  # 5 cm off: clipped to the residual range
+    assert policy(TensorDict({"observation": far}, []))["action"][0] == -1.0
+    with pytest.raises(ValueError, match="gains"):
+        feedback_residual(env, gains=(1.0,))
+
+
+def test_constant_residual_validates_its_action():
+    policy = constant_residual([0, 0, -0.5, 0, 0, 0])
+    out = policy(TensorDict({"observation": torch.zeros(3, 8)}, [3]))["action"]
+    assert out.shape == (3, 6) and bool((out[:, 2] == -0.5).all())
+    with pytest.raises(ValueError, match="action"):
+        constant_residual([0, 0, 2.0, 0, 0, 0])
+
+
+def test_cli_evaluates_a_scripted_residual_on_the_training_env(capsys):
+    out = main(["--policy", "feedback", "--episodes", "2", "env=toy", "adaptation=always"])
+    printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert printed == out and out["episodes"] == 2
+    assert 0.0 <= out["eval/success_rate"] <= 1.0 and math.isfinite(out["eval/return"])

@@ -1,0 +1,137 @@
+"""Scripted residuals through the training env: the reference points of the learning problem.
+
+A learned residual should at least match what a hand-written one does in the same env, gate and
+evaluation. :func:`feedback_residual` is a proportional law on the end-effector's error to its goal, read
+from the agent's own (normalised) observation,
+
+.. math::
+    a_{pos} = -k_p\\, (p - p_{goal}) / \\Delta p_{max}, \\qquad
+    a_{rot} = k_r\\, (q_{goal} \\ominus q) / \\Delta\\nu_{max},
+
+clipped to ``[-1, 1]``: a deterministic residual of the paper's form that the residual SAC could represent.
+:func:`constant_residual` holds one action. Both are ``TensorDictModule`` policies for
+:func:`~torchrl_residual.training.evaluation.evaluate`.
+
+    python -m torchrl_residual.training.scripted --policy feedback --gains 3 3 --episodes 30
+    python -m torchrl_residual.training.scripted --policy constant --action 0 0 -0.66 0 0 0
+
+prints one JSON line (success rate, steps to success, return). Extra arguments are Hydra overrides of
+``conf/config.yaml``, so the env, gate and residual range are the training run's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.envs import ObservationNorm, TransformedEnv
+
+from torchrl_residual.geometry import quat_difference, quat_normalize
+
+__all__ = ["feedback_residual", "constant_residual", "main"]
+
+
+def _transform(env: TransformedEnv, cls):
+    found = [t for t in env.transform if isinstance(t, cls)]
+    if not found:
+        raise ValueError(f"env: the training env has no {cls.__name__} transform")
+    return found[-1]
+
+
+class _Feedback(nn.Module):
+    def __init__(self, loc, scale, max_delta, gains):
+        super().__init__()
+        self.register_buffer("loc", loc[:7].clone())  # the end-effector goal pose [7]
+        self.register_buffer("scale", scale[:7].clone())
+        self.register_buffer("max_delta", max_delta.clone())  # [6]
+        self.kp, self.kr = float(gains[0]), float(gains[1])
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        pose = observation[..., :7] * self.scale + self.loc  # [*B, 7], the end-effector pose in T
+        goal_q = self.loc[3:].expand_as(pose[..., 3:])
+        rot_error = quat_difference(goal_q, quat_normalize(pose[..., 3:]))  # [*B, 3], q_goal ⊖ q
+        pos = -self.kp * (pose[..., :3] - self.loc[:3]) / self.max_delta[:3]
+        rot = self.kr * rot_error / self.max_delta[3:]
+        return torch.cat([pos, rot], -1).clamp(-1.0, 1.0)  # [*B, 6]
+
+
+def feedback_residual(env: TransformedEnv, gains: Sequence[float] = (3.0, 3.0)) -> TensorDictModule:
+    """The proportional residual of the module doc for the training env ``env`` (gains ``(k_p, k_r)``)."""
+    from torchrl_residual.transforms import PoseComposition
+
+    if len(gains) != 2 or any(not float(g) >= 0 for g in gains):
+        raise ValueError(f"gains: expected two numbers >= 0 (k_p, k_r), got {list(gains)}")
+    norm = _transform(env, ObservationNorm)
+    comp = _transform(env, PoseComposition)
+    max_delta = torch.cat([comp.max_delta_pos, comp.max_delta_rot]).float()
+    module = _Feedback(norm.loc.float(), norm.scale.float(), max_delta, gains)
+    return TensorDictModule(module, in_keys=["observation"], out_keys=["action"])
+
+
+class _Constant(nn.Module):
+    def __init__(self, action):
+        super().__init__()
+        self.register_buffer("value", action)
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return self.value.expand(*observation.shape[:-1], -1).clone()
+
+
+def constant_residual(action: Sequence[float]) -> TensorDictModule:
+    """A policy that always sends the residual ``action`` (6 numbers in ``[-1, 1]``)."""
+    value = torch.as_tensor(action, dtype=torch.float32)
+    if value.shape != (6,) or bool((value.abs() > 1).any()):
+        raise ValueError(f"action: expected 6 numbers in [-1, 1], got {list(action)}")
+    return TensorDictModule(_Constant(value), in_keys=["observation"], out_keys=["action"])
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", choices=("zero", "constant", "feedback"), default="feedback")
+    parser.add_argument("--gains", type=float, nargs=2, default=(3.0, 3.0), metavar=("KP", "KR"))
+    parser.add_argument("--action", type=float, nargs=6, default=None, help="the constant residual")
+    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides of conf/config.yaml")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from .config import validate_config
+    from .envs import fit_nominal, make_training_env
+    from .evaluation import evaluate
+
+    conf = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
+    with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
+        cfg = compose("config", overrides=["logger=none", *args.overrides])
+    cfg = validate_config(OmegaConf.to_container(cfg, resolve=True))
+    torch.set_num_threads(cfg["num_threads"])
+    env = make_training_env(cfg, fit_nominal(cfg), seed=cfg["eval"]["seed"])
+    if args.policy == "feedback":
+        policy = feedback_residual(env, args.gains)
+    else:
+        action = args.action if args.policy == "constant" else [0.0] * 6
+        if action is None:
+            parser.error("--policy constant needs --action (6 numbers)")
+        policy = constant_residual(action)
+    metrics = evaluate(env, policy, args.episodes, cfg["eval"]["seed"])
+    out = {
+        "policy": args.policy,
+        "gains": list(args.gains) if args.policy == "feedback" else None,
+        "action": args.action if args.policy == "constant" else None,
+        "episodes": args.episodes,
+        "overrides": args.overrides,
+        **{k: round(v, 4) for k, v in metrics.items() if k.startswith("eval/")},
+    }
+    print(json.dumps(out))
+    env.close(raise_if_closed=False)
+    return out
+
+
+if __name__ == "__main__":
+    main()
