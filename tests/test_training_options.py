@@ -206,6 +206,9 @@ def test_extra_observation_poses_are_appended_and_normalised_around_the_goal():
         ("agent.gated_only=3", "agent.gated_only"),
         ("agent.critic_layer_norm=maybe", "agent.critic_layer_norm"),
         ("residual.hold_steps=0", "residual.hold_steps"),
+        ("agent.critic=quadratic", "agent.critic"),
+        ("agent.actor_eps=0", "agent.actor_eps"),
+        ("residual.rate=-1", "residual.rate"),
     ],
 )
 def test_option_validation_names_the_key(override, key):
@@ -235,3 +238,8 @@ def test_dueling_critic_splits_state_value_and_action_advantage():
     torch.testing.assert_close(torch.autograd.grad(net(obs, action).sum(), action)[0], grad_a)
     with pytest.raises(ValueError, match="critic"):
         make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)), critic="quadratic")
+
+
+def test_actor_eps_goes_to_the_actor_group_only():
+    agent = SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), actor_eps=1e-3)
+    assert [g["eps"] for g in agent.optimizer.param_groups] == [1e-3, 1e-8, 1e-8]

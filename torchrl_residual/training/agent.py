@@ -277,9 +277,18 @@ def make_loss(
 
 
 def make_optimizer(
-    loss: SACLoss, *, lr_actor: float = 3e-4, lr_critic: float = 3e-4, lr_alpha: float = 3e-4
+    loss: SACLoss,
+    *,
+    lr_actor: float = 3e-4,
+    lr_critic: float = 3e-4,
+    lr_alpha: float = 3e-4,
+    actor_eps: float = 1e-8,
 ) -> torch.optim.Adam:
     """One Adam over three parameter groups (actor, critics, log alpha), each with its own learning rate.
+
+    ``actor_eps`` is the actor group's Adam epsilon: Adam moves every weight by about ``lr`` per step however
+    small its gradient, unless the gradient is below ``eps``; a larger value turns the actor's update into
+    plain gradient steps where the critic's action gradient is tiny.
 
     ``foreach=True``: the multi-tensor implementation (PyTorch picks the per-tensor loop on CPU otherwise),
     the same arithmetic in fewer kernel launches.
@@ -287,8 +296,10 @@ def make_optimizer(
     for name, lr in (("lr_actor", lr_actor), ("lr_critic", lr_critic), ("lr_alpha", lr_alpha)):
         if not lr > 0:
             raise ValueError(f"{name}: expected a learning rate > 0, got {lr}")
+    if not actor_eps > 0:
+        raise ValueError(f"actor_eps: expected > 0, got {actor_eps}")
     groups = [
-        {"params": list(loss.actor_network_params.flatten_keys().values()), "lr": lr_actor},
+        {"params": list(loss.actor_network_params.flatten_keys().values()), "lr": lr_actor, "eps": actor_eps},
         {"params": list(loss.qvalue_network_params.flatten_keys().values()), "lr": lr_critic},
         {"params": [loss.log_alpha], "lr": lr_alpha},
     ]
@@ -375,6 +386,7 @@ class SACAgent:
         critic_layer_norm: bool = False,
         critic: str = "mlp",
         actor_ema: float = 0.0,
+        actor_eps: float = 1e-8,
         obs_key: str = "observation",
         deactivate_vmap: bool = False,
     ) -> SACAgent:
@@ -401,7 +413,9 @@ class SACAgent:
             target_entropy=target_entropy,
             deactivate_vmap=deactivate_vmap,
         )
-        optimizer = make_optimizer(loss, lr_actor=lr_actor, lr_critic=lr_critic, lr_alpha=lr_alpha)
+        optimizer = make_optimizer(
+            loss, lr_actor=lr_actor, lr_critic=lr_critic, lr_alpha=lr_alpha, actor_eps=actor_eps
+        )
         return cls(actor, qvalue, loss, updater, optimizer, actor_ema=actor_ema)
 
     def update(self, batch: TensorDictBase, train_actor: bool = True) -> TensorDictBase:

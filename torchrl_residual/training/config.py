@@ -178,6 +178,7 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _int(cfg, "agent.critic_burn_in", 0)
     _bool(cfg, "agent.critic_layer_norm")
     _choice(cfg, "agent.critic", ("mlp", "dueling"))
+    _num(cfg, "agent.actor_eps", 0.0, strict_low=True)
     _bool(cfg, "agent.gated_only")
     _int(cfg, "agent.n_steps", 1)
     _num(cfg, "agent.actor_ema", 0.0, 1.0, strict_high=True)

@@ -59,6 +59,7 @@ _AGENT_KEYS = (
     "critic_layer_norm",
     "actor_ema",
     "critic",
+    "actor_eps",
 )
 
 
