@@ -76,3 +76,20 @@ def test_specs_batched_envs_and_partial_resets():
     assert torch.equal(state[steps == 0], torch.zeros_like(state[steps == 0]))  # zero at every episode start
     with pytest.raises(ValueError, match="rate"):
         IntegratedResidual(0.0)
+
+
+def test_pose_delta_is_the_last_steps_motion():
+    from torchrl.envs import TransformedEnv
+
+    from torchrl_residual.geometry import quat_difference
+    from torchrl_residual.transforms import PoseDelta
+
+    env = TransformedEnv(PoseLagEnv(batch_size=(2,), horizon=5), PoseDelta("ee_pose", "pose_delta"))
+    check_env_specs(env)
+    rollout = env.rollout(4)
+    assert torch.equal(rollout["pose_delta"][:, 0], torch.zeros(2, 6))  # 0 at reset
+    before, after = rollout["ee_pose"], rollout["next", "ee_pose"]
+    rotation = quat_difference(after[..., 3:], before[..., 3:])
+    expected = torch.cat([after[..., :3] - before[..., :3], rotation], -1)
+    torch.testing.assert_close(rollout["next", "pose_delta"], expected)
+    assert rollout["next", "pose_delta"].abs().sum() > 0

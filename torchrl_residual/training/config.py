@@ -110,6 +110,8 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _num(cfg, "residual.cond_std", 0.0, strict_low=True)
     _bool(cfg, "residual.include_phase")
     _int(cfg, "residual.hold_steps", 1)
+    _bool(cfg, "residual.pose_delta")
+    _num(cfg, "residual.delta_scale", 0.0, strict_low=True)
     if _get(cfg, "residual.rate") is not None:
         _num(cfg, "residual.rate", 0.0, 2.0, strict_low=True)
     extra = _get(cfg, "residual.extra_obs_poses")

@@ -96,9 +96,12 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
         a ``TransformedEnv`` whose agent-side action is the 6-D residual and whose ``observation`` is
         ``ee_pose`` (+ ``phase`` with ``residual.include_phase``).
     """
+    from torchrl.envs import TransformedEnv
+
     from torchrl_residual.transforms import (
         IntegratedResidual,
         PoseComposition,
+        PoseDelta,
         ProMPNominal,
         make_residual_env,
     )
@@ -120,8 +123,12 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
         max_delta_pos=float(res["max_delta_pos"]), max_delta_rot=float(res["max_delta_rot"])
     )
     pose_keys = ("ee_pose", *res.get("extra_obs_poses", ()))
+    inner = base
+    if res.get("pose_delta"):
+        inner = TransformedEnv(base, PoseDelta("ee_pose", "pose_delta"))
+        pose_keys = (*pose_keys, "pose_delta")
     env = make_residual_env(
-        base,
+        inner,
         prompnominal,
         gate,
         composition,
@@ -129,27 +136,35 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
         include_phase=bool(res["include_phase"]),
         integrator=None if res.get("rate") is None else IntegratedResidual(float(res["rate"])),
     )
-    env.append_transform(_observation_norm(base, grasp, res, env.observation_spec["observation"].shape[-1]))
+    obs_keys = [*pose_keys, *(["residual_state"] if res.get("rate") is not None else [])]
+    obs_keys += ["phase"] if res["include_phase"] else []
+    env.append_transform(_observation_norm(base, grasp, res, obs_keys))
     env.set_seed(seed)
     return env
 
 
-def _observation_norm(base, grasp, res: dict, obs_dim: int) -> ObservationNorm:
+def _observation_norm(base, grasp, res: dict, obs_keys: list[str]) -> ObservationNorm:
     """Affine normalisation of the agent's observation around the end-effector's goal pose.
 
     The paper's state is the 7-D end-effector pose in T (metres, unit quaternion); the corrections that
     decide an insertion are millimetres and degrees, i.e. input differences of 1e-3 that a freshly
     initialised MLP barely resolves. The agent sees ``(ee_pose - X_TI_goal X_IE) / scale`` instead (same
-    information, inputs of order 1); ``phase`` (when included) is passed through unchanged.
+    information, inputs of order 1); the other pose blocks likewise, ``pose_delta`` in units of
+    ``residual.delta_scale`` (1 mm / 1 mrad), ``phase`` and ``residual_state`` unchanged.
     """
     goal = getattr(base, "goal_pose", None)
     identity = torch.tensor([0, 0, 0, 1, 0, 0, 0.0])
     goal = identity if goal is None else torch.as_tensor(goal, dtype=torch.float32)
     ee_goal = goal if grasp is None else pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
-    loc = torch.zeros(obs_dim)
-    scale = torch.ones(obs_dim)
-    for i in range(1 + len(res.get("extra_obs_poses", ()))):  # each 7-D pose block, around the same goal
-        loc[7 * i : 7 * i + 7] = ee_goal
-        scale[7 * i : 7 * i + 3] = float(res["obs_position_scale"])
-        scale[7 * i + 3 : 7 * i + 7] = float(res["obs_orientation_scale"])
+    pos, rot = float(res["obs_position_scale"]), float(res["obs_orientation_scale"])
+    blocks = {  # key: (loc, scale); CatTensors concatenates its keys in sorted order
+        "ee_pose": (ee_goal, torch.tensor([pos] * 3 + [rot] * 4)),
+        "env_action": (ee_goal, torch.tensor([pos] * 3 + [rot] * 4)),
+        "nominal_pose": (ee_goal, torch.tensor([pos] * 3 + [rot] * 4)),
+        "phase": (torch.zeros(1), torch.ones(1)),
+        "pose_delta": (torch.zeros(6), torch.full((6,), float(res.get("delta_scale", 1e-3)))),
+        "residual_state": (torch.zeros(6), torch.ones(6)),
+    }
+    loc = torch.cat([blocks[k][0] for k in sorted(obs_keys)])
+    scale = torch.cat([blocks[k][1] for k in sorted(obs_keys)])
     return ObservationNorm(loc=loc, scale=scale, in_keys=["observation"], standard_normal=True)

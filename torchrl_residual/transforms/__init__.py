@@ -10,6 +10,7 @@ from .composition import PoseComposition, ResidualAction
 from .factory import make_residual_env
 from .gates import AlwaysOnGate, DelayedGate, DistanceGate, Gate, NominalOnlyGate, TimeGate, VarianceGate
 from .integration import IntegratedResidual
+from .motion import PoseDelta
 from .nominal import NominalPolicy, ProMPNominal, chi2_quantile
 
 __all__ = [
@@ -25,6 +26,7 @@ __all__ = [
     "PoseComposition",
     "ResidualAction",
     "IntegratedResidual",
+    "PoseDelta",
     "make_residual_env",
     "chi2_quantile",
 ]
