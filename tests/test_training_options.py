@@ -243,3 +243,27 @@ def test_dueling_critic_splits_state_value_and_action_advantage():
 def test_actor_eps_goes_to_the_actor_group_only():
     agent = SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), actor_eps=1e-3)
     assert [g["eps"] for g in agent.optimizer.param_groups] == [1e-3, 1e-8, 1e-8]
+
+
+def test_privileged_critic_reads_the_simulator_state_and_the_actor_does_not():
+    from test_training import _cfg
+
+    from torchrl_residual.training.config import validate_config
+    from torchrl_residual.training.envs import fit_nominal, make_training_env
+
+    cfg = validate_config(_cfg("agent.privileged_critic=true", "logger=none"))
+    env = make_training_env(cfg, fit_nominal(cfg), seed=0)
+    td = env.reset()
+    assert td["privileged_state"].shape == (21,)
+    actor, qvalue = make_sac_agent(
+        env.observation_spec["observation"],
+        env.full_action_spec_unbatched["action"],
+        critic_extra=("privileged_state", 21),
+    )
+    assert list(qvalue.in_keys) == ["observation", "privileged_state", "action"]
+    assert "privileged_state" not in actor.in_keys
+    td = actor(td)
+    assert qvalue(td)["state_action_value"].shape == (1,)
+    env.close()
+    with pytest.raises(ValueError, match="agent.privileged_critic"):
+        validate_config(_cfg("env=toy", "agent.privileged_critic=true"))

@@ -22,3 +22,4 @@ noise_correlation: 0.0      # AR(1) correlation of the collector's exploration n
 actor_ema: 0.0              # > 0: evaluate (and deploy) a Polyak average of the actor's weights with this factor
 critic: mlp                 # mlp (the paper's) | dueling: Q = V(s) + A(s, a) - A(s, 0)
 actor_eps: 1.0e-8           # Adam epsilon of the actor (torch's default); larger: small gradients give small steps
+privileged_critic: false    # the critics also see the simulator's privileged_state (asymmetric actor-critic)

@@ -61,7 +61,9 @@ class UbongoEnv(EnvBase):
         from_pixels: bool = False,
         render_kwargs: dict[str, Any] | None = None,
         device: torch.device | str | None = None,
+        privileged: bool = False,
     ):
+        self.privileged = bool(privileged)
         config = config if config is not None else UbongoEnvConfig()
         if not isinstance(config, UbongoEnvConfig):
             raise ValueError(f"config: expected an UbongoEnvConfig, got {type(config).__name__}")
@@ -101,6 +103,8 @@ class UbongoEnv(EnvBase):
             "success": flag.clone(),
             "unstable": flag.clone(),
         }
+        if self.privileged:  # simulator state hidden from the paper's observation (for an asymmetric critic)
+            obs["privileged_state"] = Unbounded(shape=(21,), dtype=torch.float32, device=self.device)
         if self.from_pixels:
             h, w = int(self.render_kwargs["height"]), int(self.render_kwargs["width"])
             obs["pixels"] = Bounded(0, 255, shape=(h, w, 3), dtype=torch.uint8, device=self.device)
@@ -141,6 +145,9 @@ class UbongoEnv(EnvBase):
             "success": torch.tensor([task.success]),
             "unstable": torch.tensor([task.unstable]),
         }
+        if self.privileged:
+            state = task.privileged_state(self.physics)
+            out["privileged_state"] = torch.as_tensor(state, dtype=torch.float32)
         if self.from_pixels:
             out["pixels"] = self.render()
         return out
@@ -215,7 +222,7 @@ def make_env(
         >>> td["next", "ee_pose"].shape
         torch.Size([3, 7])
     """
-    env_kwargs = {k: overrides.pop(k) for k in ("render_kwargs", "device") if k in overrides}
+    env_kwargs = {k: overrides.pop(k) for k in ("render_kwargs", "device", "privileged") if k in overrides}
     if config is None:
         config = UbongoEnvConfig()
     elif isinstance(config, dict):

@@ -214,7 +214,8 @@ class UbongoInsertion(composer.Task):
         self._assumed_grasp = np.asarray(cfg.effects.assumed_grasp(self._true_grasp), dtype=np.float64)
         self._inv_assumed_grasp = _pose_inv(self._assumed_grasp)
         self._arm_qpos = physics.bind(self._panda.joints).qpos  # view into data.qpos
-        self._arm_qvel = physics.bind(self._panda.joints).qvel
+        self._arm_qvel = physics.bind(self._panda.joints).qvel  # for writing only: reads are not refreshed
+        self._arm_dofs = np.asarray(physics.bind(self._panda.joints).dofadr)  # read data.qvel[...] instead
         self._ctrl_ids = np.asarray(physics.bind(self._panda.actuators).element_id)
         self._controller = CartesianImpedanceController.from_physics(
             physics,
@@ -296,7 +297,7 @@ class UbongoInsertion(composer.Task):
                 warnings > 0
                 or not np.isfinite(data.qpos).all()
                 or not np.isfinite(data.qvel).all()
-                or np.abs(self._arm_qvel).max() > self._config.unstable_qvel
+                or np.abs(data.qvel[self._arm_dofs]).max() > self._config.unstable_qvel
             )
         if not self._unstable:
             self._update_outcome(physics)
@@ -314,6 +315,18 @@ class UbongoInsertion(composer.Task):
         )
         pos_err = float(np.linalg.norm(interest[:3] - self._goal[:3]))
         self._success = pos_err < cfg.success_position_tol and ang_err < cfg.success_angle_tol
+
+    def privileged_state(self, physics) -> np.ndarray:
+        """``[21]``: arm joint velocities (7), the controller's filtered set-point in T (7), the true interest
+        pose in T (7): the state the paper's 7-D observation does not show (an asymmetric critic's input)."""
+        setpoint = self._controller.setpoint if self._controller is not None else self._x_wt
+        return np.concatenate(
+            [
+                np.array(physics.data.qvel[self._arm_dofs], dtype=np.float64),
+                self._in_target(setpoint),
+                self._true_interest,
+            ]
+        )
 
     @property
     def true_interest_pose(self) -> np.ndarray:

@@ -164,6 +164,7 @@ def make_sac_agent(
     init_weight: float = 1e-3,
     critic_layer_norm: bool = False,
     critic: str = "mlp",
+    critic_extra: tuple[str, int] | None = None,
 ) -> tuple[ProbabilisticActor, ValueOperator]:
     """Build the residual actor and one Q network (paper Sec. IV-A: two layers of 128 ReLU units).
 
@@ -180,6 +181,8 @@ def make_sac_agent(
         init_weight: the last actor layer's weights are drawn from ``U(-init_weight, init_weight)`` and its
             bias is zero, so the initial residual mean is within about ``init_weight * ||h||_1`` of 0.
         critic: ``"mlp"`` (the paper's MLP over ``[s, a]``) or ``"dueling"`` (:class:`DuelingQ`).
+        critic_extra: ``(key, width)`` of an input only the critic reads (an asymmetric critic, Pinto et al.
+            2018: e.g. the simulator's ``privileged_state``); the actor keeps the paper's observation.
         critic_layer_norm: a ``LayerNorm`` after each hidden linear layer of the Q network (Ball et al. 2023,
             RLPD): it bounds how far the critic extrapolates to actions the replay has not seen, the
             failure in which the actor drives the residual to a corner of its box.
@@ -215,9 +218,12 @@ def make_sac_agent(
         distribution_kwargs={"low": spec.space.low, "high": spec.space.high, "tanh_loc": False},
         return_log_prob=False,
     )
+    extra_keys, extra_dim = ([critic_extra[0]], int(critic_extra[1])) if critic_extra else ([], 0)
     if critic not in ("mlp", "dueling"):
         raise ValueError(f"critic: expected 'mlp' or 'dueling', got {critic!r}")
     if critic == "dueling":
+        if extra_keys:
+            raise ValueError("critic_extra: only for the 'mlp' critic")
         if critic_layer_norm:
             raise ValueError("critic_layer_norm: only for the 'mlp' critic")
         dueling = DuelingQ(obs_dim, act_dim, hidden)
@@ -227,9 +233,13 @@ def make_sac_agent(
         norm = {"norm_class": nn.LayerNorm, "norm_kwargs": [{"normalized_shape": h} for h in hidden]}
     qvalue = _DirectWriteValueOperator(
         MLP(
-            in_features=obs_dim + act_dim, out_features=1, num_cells=hidden, activation_class=nn.ReLU, **norm
+            in_features=obs_dim + extra_dim + act_dim,
+            out_features=1,
+            num_cells=hidden,
+            activation_class=nn.ReLU,
+            **norm,
         ),
-        in_keys=[obs_key, "action"],
+        in_keys=[obs_key, *extra_keys, "action"],
     )
     return actor, qvalue
 
@@ -385,6 +395,7 @@ class SACAgent:
         target_entropy: float | str = "auto",
         critic_layer_norm: bool = False,
         critic: str = "mlp",
+        critic_extra: tuple[str, int] | None = None,
         actor_ema: float = 0.0,
         actor_eps: float = 1e-8,
         obs_key: str = "observation",
@@ -402,6 +413,7 @@ class SACAgent:
             init_weight=init_weight,
             critic_layer_norm=critic_layer_norm,
             critic=critic,
+            critic_extra=critic_extra,
         )
         loss, updater = make_loss(
             actor,

@@ -181,6 +181,8 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _bool(cfg, "agent.critic_layer_norm")
     _choice(cfg, "agent.critic", ("mlp", "dueling"))
     _num(cfg, "agent.actor_eps", 0.0, strict_low=True)
+    if _bool(cfg, "agent.privileged_critic") and _get(cfg, "env.name") != "ubongo":
+        raise ValueError("agent.privileged_critic: only the ubongo env has a privileged_state")
     _bool(cfg, "agent.gated_only")
     _int(cfg, "agent.n_steps", 1)
     _num(cfg, "agent.actor_ema", 0.0, 1.0, strict_high=True)

@@ -83,6 +83,8 @@ def _base_env(cfg: dict, seed: int, from_pixels: bool):
     from torchrl_residual.envs import make_env
 
     kwargs = {}
+    if cfg["agent"].get("privileged_critic"):
+        kwargs["privileged"] = True
     video = cfg["env"].get("video")
     if from_pixels and video:
         kwargs["render_kwargs"] = {"height": int(video["height"]), "width": int(video["width"])}
@@ -139,6 +141,16 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
     obs_keys = [*pose_keys, *(["residual_state"] if res.get("rate") is not None else [])]
     obs_keys += ["phase"] if res["include_phase"] else []
     env.append_transform(_observation_norm(base, grasp, res, obs_keys))
+    if "privileged_state" in env.observation_spec.keys():  # joint velocities, set-point in T, true interest
+        goal = torch.as_tensor(base.goal_pose, dtype=torch.float32)
+        ee_goal = pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
+        pos, rot = float(res["obs_position_scale"]), float(res["obs_orientation_scale"])
+        pose_scale = torch.tensor([pos] * 3 + [rot] * 4)
+        loc = torch.cat([torch.zeros(7), ee_goal, goal])
+        scale = torch.cat([torch.ones(7), pose_scale, pose_scale])
+        env.append_transform(
+            ObservationNorm(loc=loc, scale=scale, in_keys=["privileged_state"], standard_normal=True)
+        )
     env.set_seed(seed)
     return env
 

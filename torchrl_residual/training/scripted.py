@@ -36,8 +36,8 @@ from torchrl_residual.geometry import quat_difference, quat_normalize
 __all__ = ["feedback_residual", "constant_residual", "main"]
 
 
-def _transform(env: TransformedEnv, cls):
-    found = [t for t in env.transform if isinstance(t, cls)]
+def _transform(env: TransformedEnv, cls, in_key: str | None = None):
+    found = [t for t in env.transform if isinstance(t, cls) and (in_key is None or in_key in t.in_keys)]
     if not found:
         raise ValueError(f"env: the training env has no {cls.__name__} transform")
     return found[-1]
@@ -66,7 +66,7 @@ def feedback_residual(env: TransformedEnv, gains: Sequence[float] = (3.0, 3.0)) 
 
     if len(gains) != 2 or any(not float(g) >= 0 for g in gains):
         raise ValueError(f"gains: expected two numbers >= 0 (k_p, k_r), got {list(gains)}")
-    norm = _transform(env, ObservationNorm)
+    norm = _transform(env, ObservationNorm, "observation")
     comp = _transform(env, PoseComposition)
     max_delta = torch.cat([comp.max_delta_pos, comp.max_delta_rot]).float()
     module = _Feedback(norm.loc.float(), norm.scale.float(), max_delta, gains)
