@@ -20,7 +20,7 @@ from typing import Any
 
 import torch
 from hydra.utils import instantiate
-from torchrl.envs import ObservationNorm
+from torchrl.envs import CatTensors, ObservationNorm
 
 from torchrl_residual.geometry import pose_compose
 
@@ -138,14 +138,10 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
         include_phase=bool(res["include_phase"]),
         integrator=None if res.get("rate") is None else IntegratedResidual(float(res["rate"])),
     )
-    obs_keys = [*pose_keys, *(["residual_state"] if res.get("rate") is not None else [])]
-    obs_keys += ["phase"] if res["include_phase"] else []
-    env.append_transform(_observation_norm(base, grasp, res, obs_keys))
+    concat = [t for t in env.transform if isinstance(t, CatTensors)][-1]  # the agent's observation
+    goal, ee_goal, pose_scale = _goal_frames(base, grasp, res)
+    env.append_transform(_observation_norm(ee_goal, pose_scale, res, concat.in_keys))
     if "privileged_state" in env.observation_spec.keys():  # joint velocities, set-point in T, true interest
-        goal = torch.as_tensor(base.goal_pose, dtype=torch.float32)
-        ee_goal = pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
-        pos, rot = float(res["obs_position_scale"]), float(res["obs_orientation_scale"])
-        pose_scale = torch.tensor([pos] * 3 + [rot] * 4)
         loc = torch.cat([torch.zeros(7), ee_goal, goal])
         scale = torch.cat([torch.ones(7), pose_scale, pose_scale])
         env.append_transform(
@@ -155,7 +151,19 @@ def make_training_env(cfg: dict, nominal: NominalModel, seed: int, *, video: boo
     return env
 
 
-def _observation_norm(base, grasp, res: dict, obs_keys: list[str]) -> ObservationNorm:
+def _goal_frames(base, grasp, res: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The interest object's goal in T, the end-effector's goal and the pose scales, each ``[7]``."""
+    goal = getattr(base, "goal_pose", None)
+    identity = torch.tensor([0, 0, 0, 1, 0, 0, 0.0])
+    goal = identity if goal is None else torch.as_tensor(goal, dtype=torch.float32)
+    ee_goal = goal if grasp is None else pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
+    pos, rot = float(res["obs_position_scale"]), float(res["obs_orientation_scale"])
+    return goal, ee_goal, torch.tensor([pos] * 3 + [rot] * 4)
+
+
+def _observation_norm(
+    ee_goal: torch.Tensor, pose_scale: torch.Tensor, res: dict, obs_keys: list[str]
+) -> ObservationNorm:
     """Affine normalisation of the agent's observation around the end-effector's goal pose.
 
     The paper's state is the 7-D end-effector pose in T (metres, unit quaternion); the corrections that
@@ -164,19 +172,14 @@ def _observation_norm(base, grasp, res: dict, obs_keys: list[str]) -> Observatio
     information, inputs of order 1); the other pose blocks likewise, ``pose_delta`` in units of
     ``residual.delta_scale`` (1 mm / 1 mrad), ``phase`` and ``residual_state`` unchanged.
     """
-    goal = getattr(base, "goal_pose", None)
-    identity = torch.tensor([0, 0, 0, 1, 0, 0, 0.0])
-    goal = identity if goal is None else torch.as_tensor(goal, dtype=torch.float32)
-    ee_goal = goal if grasp is None else pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
-    pos, rot = float(res["obs_position_scale"]), float(res["obs_orientation_scale"])
-    blocks = {  # key: (loc, scale); CatTensors concatenates its keys in sorted order
-        "ee_pose": (ee_goal, torch.tensor([pos] * 3 + [rot] * 4)),
-        "env_action": (ee_goal, torch.tensor([pos] * 3 + [rot] * 4)),
-        "nominal_pose": (ee_goal, torch.tensor([pos] * 3 + [rot] * 4)),
+    blocks = {  # key: (loc, scale); obs_keys in CatTensors' (sorted) order
+        "ee_pose": (ee_goal, pose_scale),
+        "env_action": (ee_goal, pose_scale),
+        "nominal_pose": (ee_goal, pose_scale),
         "phase": (torch.zeros(1), torch.ones(1)),
         "pose_delta": (torch.zeros(6), torch.full((6,), float(res.get("delta_scale", 1e-3)))),
         "residual_state": (torch.zeros(6), torch.ones(6)),
     }
-    loc = torch.cat([blocks[k][0] for k in sorted(obs_keys)])
-    scale = torch.cat([blocks[k][1] for k in sorted(obs_keys)])
+    loc = torch.cat([blocks[k][0] for k in obs_keys])
+    scale = torch.cat([blocks[k][1] for k in obs_keys])
     return ObservationNorm(loc=loc, scale=scale, in_keys=["observation"], standard_normal=True)

@@ -180,7 +180,9 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     # ---- agent, replay buffer; resume if asked
     obs_spec = env.observation_spec["observation"]
     act_spec = env.full_action_spec_unbatched["action"]
-    extra = ("privileged_state", 21) if cfg["agent"]["privileged_critic"] else None
+    extra = None
+    if cfg["agent"]["privileged_critic"]:
+        extra = ("privileged_state", env.observation_spec["privileged_state"].shape[-1])
     agent_kwargs = {k: cfg["agent"][k] for k in _AGENT_KEYS}
     agent = SACAgent.build(obs_spec, act_spec, critic_extra=extra, **agent_kwargs)
     hold = cfg["residual"]["hold_steps"]
