@@ -11,7 +11,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_residual.training.agent import SACAgent, make_sac_agent
 from torchrl_residual.training.exploration import CorrelatedExploration
-from torchrl_residual.training.replay import n_step_returns, prepare_for_replay
+from torchrl_residual.training.replay import n_step_returns, potential_shaping, prepare_for_replay
 
 
 def _trajectory(T: int = 8, terminal: int | None = 4) -> TensorDict:
@@ -209,6 +209,9 @@ def test_extra_observation_poses_are_appended_and_normalised_around_the_goal():
         ("agent.critic=quadratic", "agent.critic"),
         ("agent.actor_eps=0", "agent.actor_eps"),
         ("residual.rate=-1", "residual.rate"),
+        ("agent.ensemble=mean", "agent.ensemble"),
+        ("agent.num_qvalue_nets=1", "agent.num_qvalue_nets"),
+        ("agent.potential_shaping=1.0", "agent.potential_shaping"),  # the toy env has no paper reward
     ],
 )
 def test_option_validation_names_the_key(override, key):
@@ -267,3 +270,70 @@ def test_privileged_critic_reads_the_simulator_state_and_the_actor_does_not():
     env.close()
     with pytest.raises(ValueError, match="agent.privileged_critic"):
         validate_config(_cfg("env=toy", "agent.privileged_critic=true"))
+
+
+def test_potential_shaping_adds_the_discounted_potential_difference_and_zero_at_termination():
+    data = _trajectory(T=6, terminal=3)
+    data.set("x", torch.arange(6.0).unsqueeze(-1))  # potential Phi(x) = 10 x
+    data.set(("next", "x"), torch.arange(1.0, 7.0).unsqueeze(-1))
+    out = potential_shaping(data, lambda x: 10 * x.squeeze(-1), gamma=0.5, key="x")
+    r = torch.arange(6.0)
+    phi, phi_next = 10 * torch.arange(6.0), 10 * torch.arange(1.0, 7.0)
+    alive = torch.tensor([1.0, 1, 1, 0, 1, 1])
+    torch.testing.assert_close(out["next", "reward"].squeeze(-1), r + 0.5 * alive * phi_next - phi)
+    assert torch.equal(data["next", "reward"].squeeze(-1), r)  # the collected batch keeps the paper's reward
+    # telescoping: the shaped discounted return of a whole episode is the unshaped one minus Phi(s_0)
+    g = 0.5 ** torch.arange(4.0)
+    torch.testing.assert_close((g * out["next", "reward"][:4, 0]).sum(), (g * r[:4]).sum() - phi[0])
+    with pytest.raises(ValueError, match="interest_pose"):
+        potential_shaping(data, lambda x: x, 0.5)
+
+
+def test_reward_potential_is_the_value_of_staying_under_the_env_reward():
+    from test_training import _cfg
+
+    from torchrl_residual.envs.task import pose_reward
+    from torchrl_residual.training.config import validate_config
+    from torchrl_residual.training.envs import fit_nominal, make_training_env, reward_potential
+
+    cfg = validate_config(_cfg("agent.potential_shaping=0.5", "agent.gamma=0.9", "logger=none"))
+    env = make_training_env(cfg, fit_nominal(cfg), seed=0)
+    pose = env.reset()["interest_pose"]
+    base = env.base_env
+    expected = 0.5 / 0.1 * pose_reward(pose, base.goal_pose, base.config.reward.w_p, base.config.reward.w_q)
+    torch.testing.assert_close(reward_potential(cfg, env)(pose), expected)
+    assert float(expected) < 0
+    cfg["agent"]["potential_shaping"] = 0.0
+    assert reward_potential(cfg, env) is None
+    env.close()
+
+
+def test_redq_ensemble_trains_every_critic_and_the_actor_on_their_mean():
+    torch.manual_seed(0)
+    agent = SACAgent.build(
+        8, Bounded(-1.0, 1.0, shape=(6,)), ensemble="redq", num_qvalue_nets=5, alpha_init=0.01
+    )
+    assert agent.loss.num_qvalue_nets == 5 and agent.loss.sub_sample_len == 2
+    batch = TensorDict(
+        {
+            "observation": torch.randn(32, 8),
+            "action": torch.rand(32, 6) * 2 - 1,
+            "next": {
+                "observation": torch.randn(32, 8),
+                "reward": torch.randn(32, 1),
+                "done": torch.zeros(32, 1, dtype=torch.bool),
+                "terminated": torch.zeros(32, 1, dtype=torch.bool),
+            },
+        },
+        [32],
+    )
+    before = agent.loss.qvalue_network_params.clone()
+    out = agent.update(batch)
+    assert out["state_action_value_actor"].shape == (5, 32)
+    for leaf in (agent.loss.qvalue_network_params - before).values(True, True):
+        assert (leaf.flatten(1).abs().sum(1) > 0).all()  # each of the 5 critics was stepped
+    assert float(agent.loss.alpha) == pytest.approx(0.01, rel=1e-2)  # not clamped to REDQLoss's [0.1, 10]
+    with pytest.raises(ValueError, match="sub_sample_len"):
+        SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), ensemble="redq", num_qvalue_nets=2)
+    with pytest.raises(ValueError, match="num_qvalue_nets"):
+        SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), num_qvalue_nets=1)

@@ -23,3 +23,7 @@ actor_ema: 0.0              # > 0: evaluate (and deploy) a Polyak average of the
 critic: mlp                 # mlp (the paper's) | dueling: Q = V(s) + A(s, a) - A(s, 0)
 actor_eps: 1.0e-8           # Adam epsilon of the actor (torch's default); larger: small gradients give small steps
 privileged_critic: false    # the critics also see the simulator's privileged_state (asymmetric actor-critic)
+ensemble: sac               # sac (the paper's clipped double Q) | redq: REDQLoss, actor on the mean of the critics
+num_qvalue_nets: 2          # critics (the paper: 2; REDQ: 10)
+sub_sample_len: 2           # redq: critics whose minimum forms the TD target at each update
+potential_shaping: 0.0      # k > 0: shaped replay rewards, potential k r(s) / (1 - gamma) (Ng et al. 1999); logs stay unshaped

@@ -28,7 +28,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
-from torchrl.objectives import SACLoss, SoftUpdate
+from torchrl.objectives import REDQLoss, SACLoss, SoftUpdate
 
 __all__ = [
     "SACAgent",
@@ -254,13 +254,36 @@ def make_loss(
     loss_function: str = "l2",
     target_entropy: float | str = "auto",
     deactivate_vmap: bool = False,
-) -> tuple[SACLoss, ForeachSoftUpdate]:
+    ensemble: str = "sac",
+    num_qvalue_nets: int = 2,
+    sub_sample_len: int = 2,
+) -> tuple[SACLoss | REDQLoss, ForeachSoftUpdate]:
     """SAC v2 loss with two Q networks and a learned entropy weight, and its Polyak target update.
 
     ``target_entropy``: ``"auto"`` is TorchRL's ``-A`` (``-6`` for the 6-D residual); a number sets it (lower
     means a less random policy at the same return). ``gamma`` goes to the TD(0) value estimator
     (Sec. IV-A: ``gamma = 0.99``).
+
+    ``ensemble="redq"`` takes TorchRL's :class:`~torchrl.objectives.REDQLoss` instead (Chen et al. 2021):
+    ``num_qvalue_nets`` critics, the TD target from the minimum over ``sub_sample_len`` of them drawn at each
+    update, and the actor's gradient from the *mean* over all of them, which averages out the critics'
+    independent errors in the action gradient (SAC's actor follows the minimum of its two). The entropy
+    weight is learned as in SAC (REDQLoss's default clamp to [0.1, 10] is widened to [1e-8, 1e8]).
+    ``ensemble="sac"`` with ``num_qvalue_nets > 2`` is SAC's clipped double Q over more critics.
     """
+    if ensemble not in ("sac", "redq"):
+        raise ValueError(f"ensemble: expected 'sac' or 'redq', got {ensemble!r}")
+    if isinstance(num_qvalue_nets, bool) or not isinstance(num_qvalue_nets, int) or num_qvalue_nets < 2:
+        raise ValueError(f"num_qvalue_nets: expected an integer >= 2, got {num_qvalue_nets!r}")
+    if ensemble == "redq" and not (
+        isinstance(sub_sample_len, int)
+        and not isinstance(sub_sample_len, bool)
+        and 1 <= sub_sample_len < num_qvalue_nets
+    ):
+        raise ValueError(
+            f"sub_sample_len: expected an integer in [1, num_qvalue_nets={num_qvalue_nets}), "
+            f"got {sub_sample_len!r}"
+        )
     if not 0.0 <= gamma < 1.0:
         raise ValueError(f"gamma: expected 0 <= gamma < 1 (paper Sec. III-C), got {gamma}")
     if not 0.0 < tau <= 1.0:
@@ -271,17 +294,21 @@ def make_loss(
         isinstance(target_entropy, (bool, str)) or not math.isfinite(float(target_entropy))
     ):
         raise ValueError(f"target_entropy: expected 'auto' or a finite number, got {target_entropy!r}")
-    loss = SACLoss(
-        actor_network=actor,
-        qvalue_network=qvalue,
-        num_qvalue_nets=2,
-        loss_function=loss_function,
-        alpha_init=alpha_init,
-        fixed_alpha=False,
-        target_entropy=target_entropy if target_entropy == "auto" else float(target_entropy),
-        delay_qvalue=True,
-        deactivate_vmap=deactivate_vmap,
-    )
+    common = {
+        "actor_network": actor,
+        "qvalue_network": qvalue,
+        "num_qvalue_nets": num_qvalue_nets,
+        "loss_function": loss_function,
+        "alpha_init": alpha_init,
+        "fixed_alpha": False,
+        "target_entropy": target_entropy if target_entropy == "auto" else float(target_entropy),
+        "delay_qvalue": True,
+        "deactivate_vmap": deactivate_vmap,
+    }
+    if ensemble == "redq":  # REDQLoss clamps alpha to [0.1, 10] by default; SAC does not
+        loss = REDQLoss(**common, sub_sample_len=sub_sample_len, min_alpha=1e-8, max_alpha=1e8)
+    else:
+        loss = SACLoss(**common)
     loss.make_value_estimator(gamma=gamma)
     return loss, ForeachSoftUpdate(loss, tau=tau)
 
@@ -398,6 +425,9 @@ class SACAgent:
         critic_extra: tuple[str, int] | None = None,
         actor_ema: float = 0.0,
         actor_eps: float = 1e-8,
+        ensemble: str = "sac",
+        num_qvalue_nets: int = 2,
+        sub_sample_len: int = 2,
         obs_key: str = "observation",
         deactivate_vmap: bool = False,
     ) -> SACAgent:
@@ -424,6 +454,9 @@ class SACAgent:
             loss_function=loss_function,
             target_entropy=target_entropy,
             deactivate_vmap=deactivate_vmap,
+            ensemble=ensemble,
+            num_qvalue_nets=num_qvalue_nets,
+            sub_sample_len=sub_sample_len,
         )
         optimizer = make_optimizer(
             loss, lr_actor=lr_actor, lr_critic=lr_critic, lr_alpha=lr_alpha, actor_eps=actor_eps

@@ -181,8 +181,16 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _bool(cfg, "agent.critic_layer_norm")
     _choice(cfg, "agent.critic", ("mlp", "dueling"))
     _num(cfg, "agent.actor_eps", 0.0, strict_low=True)
+    ensemble = _choice(cfg, "agent.ensemble", ("sac", "redq"))
+    nets = _int(cfg, "agent.num_qvalue_nets", 2)
+    if ensemble == "redq":
+        sub = _int(cfg, "agent.sub_sample_len", 1)
+        if sub >= nets:
+            raise ValueError(f"agent.sub_sample_len: must be below agent.num_qvalue_nets ({nets}), got {sub}")
     if _bool(cfg, "agent.privileged_critic") and _get(cfg, "env.name") != "ubongo":
         raise ValueError("agent.privileged_critic: only the ubongo env has a privileged_state")
+    if _num(cfg, "agent.potential_shaping", 0.0) > 0 and _get(cfg, "env.name") != "ubongo":
+        raise ValueError("agent.potential_shaping: only the ubongo env has the paper's reward to shape")
     _bool(cfg, "agent.gated_only")
     _int(cfg, "agent.n_steps", 1)
     _num(cfg, "agent.actor_ema", 0.0, 1.0, strict_high=True)

@@ -15,6 +15,7 @@ with synthetic demonstrations (smoke tests of the training loop).
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,7 +25,7 @@ from torchrl.envs import CatTensors, ObservationNorm
 
 from torchrl_residual.geometry import pose_compose
 
-__all__ = ["NominalModel", "fit_nominal", "make_training_env"]
+__all__ = ["NominalModel", "fit_nominal", "make_training_env", "reward_potential"]
 
 
 @dataclass
@@ -183,3 +184,35 @@ def _observation_norm(
     loc = torch.cat([blocks[k][0] for k in obs_keys])
     scale = torch.cat([blocks[k][1] for k in obs_keys])
     return ObservationNorm(loc=loc, scale=scale, in_keys=["observation"], standard_normal=True)
+
+
+def _innermost(env):
+    while hasattr(env, "base_env"):
+        env = env.base_env
+    return env
+
+
+def reward_potential(cfg: dict, env) -> Callable[[torch.Tensor], torch.Tensor] | None:
+    """The shaping potential of ``agent.potential_shaping`` (``None`` when it is 0).
+
+    ``Phi(x) = k / (1 - gamma) * r(x)``: ``k`` times the discounted value of staying at the interest
+    object's pose ``x`` ``[*B, 7]`` in T forever under the env's own dense reward (paper Sec. IV-A,
+    :func:`~torchrl_residual.envs.task.pose_reward` with the env's weights); see
+    :func:`~torchrl_residual.training.replay.potential_shaping`.
+
+    Raises:
+        ValueError: on an env without the paper's reward (the toy env).
+    """
+    k = float(cfg["agent"].get("potential_shaping", 0.0))
+    if k == 0.0:
+        return None
+    base = _innermost(env)
+    weights = getattr(getattr(base, "config", None), "reward", None)
+    if weights is None or not hasattr(base, "goal_pose"):
+        raise ValueError("agent.potential_shaping: needs the ubongo env (its reward weights and goal pose)")
+    from torchrl_residual.envs.task import pose_reward
+
+    goal = base.goal_pose.to(torch.float32)
+    scale = k / (1.0 - float(cfg["agent"]["gamma"]))
+    w_p, w_q = float(weights.w_p), float(weights.w_q)
+    return lambda pose: scale * pose_reward(pose, goal, w_p, w_q)

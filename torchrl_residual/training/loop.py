@@ -33,11 +33,11 @@ from .checkpoint import (
     set_rng_state,
 )
 from .config import validate_config
-from .envs import fit_nominal, make_training_env
+from .envs import fit_nominal, make_training_env, reward_potential
 from .evaluation import evaluate, zero_residual_policy
 from .exploration import CorrelatedExploration, HeldResidual
 from .logging import MetricsHistory, make_logger, plot_learning_curves, plot_promp, write_summary, write_video
-from .replay import decision_transitions, make_replay_buffer, prepare_for_replay
+from .replay import decision_transitions, make_replay_buffer, potential_shaping, prepare_for_replay
 
 __all__ = ["train", "EVAL_KEYS"]
 
@@ -60,6 +60,9 @@ _AGENT_KEYS = (
     "actor_ema",
     "critic",
     "actor_eps",
+    "ensemble",
+    "num_qvalue_nets",
+    "sub_sample_len",
 )
 
 
@@ -266,11 +269,13 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
             init_random_frames=max(0, cfg["collector"]["init_random_frames"] - frames),
             auto_register_policy_transforms=False,
         )
+        shaping = reward_potential(cfg, env)
         for data in collector:
             n = data.numel()
             frames += n
+            shaped = data if shaping is None else potential_shaping(data, shaping, cfg["agent"]["gamma"])
             stored = prepare_for_replay(
-                decision_transitions(data, cfg["agent"]["gamma"], cfg["agent"]["n_steps"], hold),
+                decision_transitions(shaped, cfg["agent"]["gamma"], cfg["agent"]["n_steps"], hold),
                 act_spec.shape[-1],
                 cfg["agent"]["reward_scale"],
                 cfg["agent"]["gated_only"],
@@ -299,7 +304,7 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
                 train_metrics["train/episode_reward"] = float(data["next", "episode_reward"][done].mean())
                 train_metrics["train/success"] = float(data["next", "terminated"][done].float().mean())
             if losses is not None:
-                train_metrics.update({f"train/{k}": float(v) for k, v in losses.items()})
+                train_metrics.update({f"train/{k}": float(v) for k, v in losses.items() if v.ndim == 0})
             last_train = {k: v for k, v in {**last_train, **train_metrics}.items()}
             _log(logger, train_metrics, frames)
 

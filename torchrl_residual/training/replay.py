@@ -8,6 +8,8 @@ transform state that only the env needs (the conditioned ProMP weights) is dropp
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
@@ -19,6 +21,7 @@ __all__ = [
     "prepare_for_replay",
     "n_step_returns",
     "decision_transitions",
+    "potential_shaping",
 ]
 
 _DONE_KEYS = ("done", "terminated", "truncated")
@@ -57,6 +60,37 @@ def n_step_returns(data: TensorDictBase, gamma: float, n_steps: int) -> TensorDi
     last = torch.arange(data.shape[-1]).expand(data.shape) + steps - 1  # [*B, T], index of step t + m - 1
     for key, flag in done.items():  # [*B, T, 1]
         out.set(("next", key), flag.gather(len(data.shape) - 1, last.unsqueeze(-1).expand_as(flag)))
+    return out
+
+
+def potential_shaping(
+    data: TensorDictBase,
+    potential: Callable[[torch.Tensor], torch.Tensor],
+    gamma: float,
+    key: str = "interest_pose",
+) -> TensorDictBase:
+    r"""Potential-based reward shaping (Ng et al. 1999) of a collected batch, in a copy.
+
+    ``r' = r + gamma (1 - terminated) Phi(s') - Phi(s)`` with ``Phi = potential(data[key])`` ``[*B, T, D] ->
+    [*B, T]``; a terminal state has potential 0, truncation bootstraps. Any potential of the state leaves the
+    optimal policy unchanged; ``Phi(s) = r(s) / (1 - gamma)``, the value of staying at ``s`` forever under the
+    paper's dense reward, removes most of the state's part of ``Q``: the shaped return is the discounted
+    progress ``(r_t - r_{t-1}) / (1 - gamma)`` plus, at a success, the cost the episode no longer pays. The
+    critic then fits what the action changes rather than how far a state is from the goal (Q's spread
+    across states is otherwise a hundred times the effect of one residual, see ``docs/training-notes.md``).
+
+    Raises:
+        ValueError: if ``key`` or ``("next", key)`` is missing.
+    """
+    if key not in data.keys() or ("next", key) not in data.keys(True):
+        raise ValueError(f"potential_shaping: the collected batch needs {key!r} and ('next', {key!r})")
+    reward = data.get(("next", "reward"))  # [*B, T, 1]
+    phi = potential(data.get(key)).reshape(reward.shape)  # [*B, T, 1]
+    phi_next = potential(data.get(("next", key))).reshape(reward.shape)
+    terminated = data.get(("next", "terminated"), None)
+    alive = 1.0 if terminated is None else (~terminated.reshape(reward.shape)).to(reward.dtype)
+    out = data.copy()
+    out.set(("next", "reward"), reward + gamma * alive * phi_next - phi)
     return out
 
 
