@@ -240,10 +240,6 @@ def test_residual_action_nominal_of_wrong_size_at_spec_time():
         make_residual_env(_VectorEnv(), nominal, None, ResidualAction(alpha_key=None, beta_key=None))
 
 
-if __name__ == "__main__":
-    pytest.main([__file__, "-q"])
-
-
 def test_mixed_gate_rows_match_row_by_row():
     """One batch mixing alpha in {0, 1}, fractional and out-of-range alphas equals composing row by row
     (the exact lerp path for {0, 1} and the slerp path are chosen per batch, the values per row)."""
@@ -284,6 +280,12 @@ def test_fused_quaternion_ops_match_pytorch_kinematics():
         torch.testing.assert_close(quat_apply(a, v), pkt.quaternion_apply(a, v), atol=10 * atol, rtol=0)
         identity = torch.tensor([1.0, 0, 0, 0], dtype=dtype)
         assert torch.equal(axis_angle_to_quat(torch.zeros(3, dtype=dtype)), identity)
+        for i in range(4):  # two unbatched quaternions: the matrix-vector path
+            torch.testing.assert_close(
+                quat_multiply(a[i], b[i]), pkt.quaternion_raw_multiply(a[i], b[i]), atol=atol, rtol=0
+            )
+            assert torch.equal(quat_multiply(identity, b[i]), b[i])
+            assert torch.equal(quat_multiply(a[i], identity), a[i])
     zero = torch.zeros(3, requires_grad=True)
     axis_angle_to_quat(zero)[1].backward()
     torch.testing.assert_close(zero.grad, torch.tensor([0.5, 0.0, 0.0]))  # d(sin(|v|/2) v/|v|)/dv at 0
@@ -294,3 +296,47 @@ def test_gate_outputs_are_observations_not_state():
     assert {"alpha", "beta"} <= set(env.full_observation_spec.keys())
     assert not {"alpha", "beta"} & set(env.full_state_spec.keys())
     check_env_specs(env, seed=0)
+
+
+def test_unbatched_rows_match_the_batched_composition():
+    """An unbatched env takes a host-side path (gate read as numbers, no lerp at alpha in {0, 1}, nothing
+    composed at beta = 0, matrix-vector products): every row composed alone equals the batched result, and
+    the exact cases stay exact."""
+    comp = PoseComposition(0.02, (0.1, 0.2, 0.3))
+    alpha = torch.tensor([0.0, 1.0, 0.25, 1.5, -0.5, 1.0, 0.0, 0.75] * 2).unsqueeze(-1)  # [N, 1]
+    beta = torch.tensor([0.0, 0.0, 1.0, 0.5, 1.0, 1.0, 1.0, 0.0] * 2).unsqueeze(-1)
+    batched = _compose(comp, CURRENT, NOMINAL, RESIDUAL, alpha, beta)
+    for i in range(N):
+        row = _compose(comp, CURRENT[i], NOMINAL[i], RESIDUAL[i], alpha[i], beta[i])  # batch_size ()
+        assert row.shape == (7,)
+        torch.testing.assert_close(row, batched[i], atol=1e-6, rtol=0)
+        if beta[i] == 0.0 and alpha[i] in (0.0, 1.0):  # hold the interpolant exactly
+            assert torch.equal(row, NOMINAL[i] if alpha[i] == 1.0 else CURRENT[i])
+    bad = CURRENT[0].clone()
+    bad[3:] *= 2
+    with pytest.raises(ValueError, match="'ee_pose'.*non-unit"):
+        _compose(comp, bad, NOMINAL[0], RESIDUAL[0], ONE[0], ZERO[0])
+    nan = NOMINAL[0].clone()
+    nan[4] = float("nan")
+    with pytest.raises(ValueError, match="'nominal_pose'.*non-unit"):
+        _compose(comp, CURRENT[0], nan, RESIDUAL[0], ONE[0], ONE[0])
+    # without the checks the same maths runs on the device (no host read)
+    unchecked = PoseComposition(0.02, (0.1, 0.2, 0.3), check_quaternions=False)
+    for i in range(N):
+        row = _compose(unchecked, CURRENT[i], NOMINAL[i], RESIDUAL[i], alpha[i], beta[i])
+        torch.testing.assert_close(row, batched[i], atol=1e-6, rtol=0)
+
+
+def test_composition_in_float64_and_a_float64_residual():
+    comp = PoseComposition(0.02, 0.1)
+    ref = _compose(comp, CURRENT, NOMINAL, RESIDUAL, ONE, ONE)
+    out = _compose(comp, CURRENT.double(), NOMINAL.double(), RESIDUAL.double(), ONE, ONE)
+    assert out.dtype == torch.float64
+    torch.testing.assert_close(out.float(), ref, atol=1e-6, rtol=0)
+    mixed = _compose(comp, CURRENT, NOMINAL, RESIDUAL.double(), ONE, ONE)  # the residual's dtype comes back
+    assert mixed.dtype == torch.float64
+    torch.testing.assert_close(mixed.float(), ref, atol=1e-6, rtol=0)
+
+
+if __name__ == "__main__":
+    pytest.main([__file__, "-q"])

@@ -12,7 +12,8 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_residual.geometry import pose_compose
-from torchrl_residual.testing import PoseLagEnv, synthetic_promp
+from torchrl_residual.promp import ProMP
+from torchrl_residual.testing import PoseLagEnv, synthetic_demos, synthetic_promp
 from torchrl_residual.transforms import (
     NominalPolicy,
     PoseComposition,
@@ -83,6 +84,26 @@ def _inv(pose):
     return pose_invert(pose)
 
 
+def test_unbatched_and_batched_evaluation_agree():
+    """An unbatched env reads its phase index as a number (one matrix-vector product); a batch gathers one
+    table row per env. Both give the ProMP API's values, steps outside [0, T] clamped to the ends."""
+    nominal = ProMPNominal(PROMP, ORIENTATION, grasp=GRASP, nominal_steps=STEPS)
+    starts = torch.tensor([[0.0, 0.0, 0.07], [0.03, -0.02, 0.09], [-0.04, 0.01, 0.06], [0.01, 0.04, 0.08]])
+    weights = nominal.condition(starts)  # [4, D*N]
+    steps = torch.tensor([[-2], [0], [4], [STEPS + 5]])
+    batched = nominal.nominal(weights, steps)
+    pose, std = _expected(starts, steps.clamp(0, STEPS))
+    torch.testing.assert_close(batched["nominal_pose"], pose, atol=2e-5, rtol=1e-4)
+    torch.testing.assert_close(batched["nominal_std"], std)
+    for i in range(4):
+        single = nominal.nominal(weights[i], steps[i])
+        for key, value in single.items():
+            assert value.shape == batched[key].shape[1:]
+            torch.testing.assert_close(value, batched[key][i], atol=1e-6, rtol=0)
+    assert nominal.nominal(weights[1], steps[1])["phase"].item() == 0.0
+    assert nominal.nominal(weights[3], steps[3])["phase"].item() == 1.0
+
+
 def test_grasp_none_is_the_interest_pose():
     env = make_env(horizon=4, batch=(2,), grasp=None)
     td = env.reset()
@@ -125,6 +146,9 @@ def test_bad_input():
         ProMPNominal(PROMP.condition(0.0, torch.zeros(2, 3), 1e-6), ORIENTATION)
     with pytest.raises(ValueError, match="nominal_steps"):
         ProMPNominal(PROMP, ORIENTATION, nominal_steps=0)
+    planar = ProMP.fit([p[:, :2] for p in synthetic_demos()[0]], num_basis=8)  # a 2-D position
+    with pytest.raises(ValueError, match="D >= 3"):
+        ProMPNominal(planar, ORIENTATION)
     nominal = ProMPNominal(PROMP, ORIENTATION, interest_key="ee_position")
     with pytest.raises(ValueError, match="'ee_position'"):
         make_residual_env(PoseLagEnv(), nominal, VarianceGate(0.01), PoseComposition(0.01, 0.1))

@@ -9,17 +9,26 @@ action is recorded under ``record_key`` (``"env_action"``) for logging.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from ..geometry import axis_angle_to_quat, quat_multiply, quat_slerp
+from ..geometry import hamilton_signs, quat_slerp
 from ._base import check_spec_key, require_key
 
 __all__ = ["PoseComposition", "ResidualAction"]
+
+# |q| in [1 - 1e-3, 1 + 1e-3], checked on the squared norm
+_UNIT_SQ_LOW, _UNIT_SQ_HIGH = (1.0 - 1e-3) ** 2, (1.0 + 1e-3) ** 2
+
+
+def _sq_norm(values: list[float]) -> float:
+    return sum(v * v for v in values)
 
 
 def _limits(value: float | Sequence[float], name: str, owner: str) -> torch.Tensor:
@@ -42,7 +51,7 @@ class _InverseComposition(Transform):
         self.alpha_key, self.beta_key = alpha_key, beta_key
         self._low = self._high = None
         self._cast_bounds: tuple[torch.Tensor, torch.Tensor] | None = None
-        self._pos_bounds_cache: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._consts_cache = None  # per-step constants of the subclass, rebuilt when the bounds change
 
     # -- specs ------------------------------------------------------------------------------------------
     def _policy_dim(self, env_leaf) -> int:
@@ -57,7 +66,7 @@ class _InverseComposition(Transform):
         space = getattr(env_leaf, "space", None)
         if space is not None and hasattr(space, "low"):
             self._low, self._high = space.low.clone(), space.high.clone()
-            self._cast_bounds = self._pos_bounds_cache = None
+            self._cast_bounds = self._consts_cache = None
         action_spec[self.action_key] = Bounded(
             -1.0,
             1.0,
@@ -153,6 +162,12 @@ class PoseComposition(_InverseComposition):
     The agent-facing action spec is ``Bounded(-1, 1, shape=[*B, 6])``; the env keeps its 7-D pose spec.
     The env action is recorded under ``record_key`` (at reset: the current pose, i.e. "hold").
 
+    A step is a few small tensor operations: the exp map, then ``W(dq) [p, q] + [dp, 0]`` with the
+    block-diagonal ``W(dq) = diag(I_3, L(dq))`` (``L``: the quaternion left-multiplication matrix). The
+    unit-norm checks and the gate's kind share one host read per step; when every row has the same alpha in
+    {0, 1} that end point is used as it is (no lerp), and when beta is also 0 the residual is not composed at
+    all (the env receives exactly the interpolant, whatever the residual holds).
+
     Args:
         max_delta_pos: position limit (m) of the residual, a number or 3 numbers.
         max_delta_rot: rotation limit (rad) of each axis-angle coordinate, a number or 3 numbers.
@@ -161,7 +176,9 @@ class PoseComposition(_InverseComposition):
         record_key: where the composed env action is recorded; ``None`` disables it.
         alpha_key, beta_key: keys of the adaptation parameters ``[*B, 1]``; ``None`` means 1.
         check_quaternions: check on every step that the current and nominal quaternions are unit norm
-            (one norm and one comparison; turn off for speed once validated).
+            (read on the host together with the gate's alpha and beta: the numbers themselves for an
+            unbatched env, one ``[2, 5]`` reduction for a batch); turn off to skip the read (the step then
+            always composes the residual).
 
     Raises:
         ValueError: on bad limits, an env action that is not ``[*B, 7]``, or missing/mis-shaped keys.
@@ -185,7 +202,6 @@ class PoseComposition(_InverseComposition):
         self.current_pose_key, self.nominal_key = current_pose_key, nominal_key
         self.check_quaternions = check_quaternions
         self._env_dim = 7
-        self._max_delta_cache: torch.Tensor | None = None
 
     def _policy_dim(self, env_leaf):
         return 6
@@ -213,63 +229,129 @@ class PoseComposition(_InverseComposition):
         current = require_key(tensordict, self.current_pose_key, "PoseComposition", 7)  # [*B, 7]
         nominal = require_key(tensordict, self.nominal_key, "PoseComposition", 7)  # [*B, 7]
         alpha, beta = self._gate(tensordict, residual.shape[:-1])  # [*B, 1] each
-        dtype = current.dtype
-        if nominal.dtype != dtype:
-            nominal = nominal.to(dtype)
-        if alpha.dtype != dtype:
-            alpha = alpha.to(dtype)
-        if beta.dtype != dtype:
-            beta = beta.to(dtype)
-        # min(alpha, 1 - alpha) is 0 exactly at alpha in {0, 1}, > 0 inside (0, 1) and < 0 outside [0, 1]
-        frac = torch.minimum(alpha, 1.0 - alpha)  # [*B, 1]
-        if self.check_quaternions:  # one host read for the unit-norm checks and the slerp decision
-            norms = torch.linalg.vector_norm(torch.stack([current, nominal], -2)[..., 3:], dim=-1)  # [*B, 2]
-            low, high = torch.aminmax(torch.cat([norms, frac], -1).reshape(-1, 3), dim=0)  # [3] each, NaN too
-            low, high = low.tolist(), high.tolist()
-            for i, key in enumerate((self.current_pose_key, self.nominal_key)):
-                if not (low[i] >= 1.0 - 1e-3 and high[i] <= 1.0 + 1e-3):  # NaN and Inf fail too
-                    raise ValueError(
-                        f"PoseComposition: {key!r} has a non-unit quaternion (norms {norms[..., i].tolist()})"
-                    )
-            exact_gate = low[2] == 0.0 and high[2] == 0.0
-        else:
-            exact_gate = not bool(frac.any())
-        # [dp, dnu] = beta * clip(r) * [dp_max, dnu_max]
-        delta = residual.clamp(-1.0, 1.0) * (beta * self._max_delta(dtype))  # [*B, 6]
+        out_dtype, dtype = residual.dtype, current.dtype
+        nominal, alpha, beta, residual = (
+            x if x.dtype == dtype else x.to(dtype) for x in (nominal, alpha, beta, residual)
+        )
+        consts = self._constants(current)
+        exact_gate, alpha_all, beta_all = self._check(current, nominal, alpha, beta, consts)
         # torch.lerp is exact at the end points: alpha = 1 gives the nominal, alpha = 0 the current pose,
         # so for the gates' usual alpha in {0, 1} its quaternion part is exactly c_q or n_q
-        interp = torch.lerp(current, nominal, alpha)  # [*B, 7]
-        pos = interp[..., :3] + delta[..., :3]  # [*B, 3]
-        if exact_gate:
-            q_interp = interp[..., 3:]  # [*B, 4]
-        else:  # slerp only when a gate interpolates (e.g. TimeGate); alpha outside [0, 1] is clamped
+        if alpha_all == 1.0 or alpha_all == 0.0:  # one end point for every row: that pose itself
+            interp = nominal if alpha_all == 1.0 else current  # [*B, 7]
+        else:
+            interp = torch.lerp(current, nominal, alpha)  # [*B, 7]
+        if not exact_gate:  # slerp only when a gate interpolates (e.g. TimeGate); alpha is clamped to [0, 1]
             c_q, n_q = current[..., 3:], nominal[..., 3:]
+            frac = torch.minimum(alpha, 1.0 - alpha)  # > 0 inside (0, 1)
             q_interp = torch.where(alpha >= 1.0, n_q, c_q)
             q_interp = torch.where(frac > 0, quat_slerp(c_q, n_q, alpha.clamp(0.0, 1.0)), q_interp)
-        quat = quat_multiply(axis_angle_to_quat(delta[..., 3:]), q_interp)  # exp(beta dnu) ∘ q_interp [*B, 4]
-        bounds = self._pos_bounds(pos)
-        if bounds is not None:
-            pos = torch.clamp(pos, bounds[0], bounds[1])
-        out = torch.cat([pos, quat], -1)  # [*B, 7]
-        return out if out.dtype == residual.dtype else out.to(residual.dtype)
+            interp = torch.cat([interp[..., :3], q_interp], -1)  # [*B, 7]
+        elif beta_all == 0.0:  # the residual does not act: the env gets exactly the interpolant
+            if consts.low is not None:
+                out = torch.clamp(interp, consts.low, consts.high)
+            else:
+                out = interp.clone() if interp is current or interp is nominal else interp
+            return out if out.dtype == out_dtype else out.to(out_dtype)
+        # [dp, dnu / 2] = beta * clip(r) * [dp_max, dnu_max / 2]: the half angle feeds the exp map directly
+        scale = consts.max_delta_half if beta_all == 1.0 else beta * consts.max_delta_half
+        delta = torch.clamp(residual, consts.minus_one, consts.one) * scale  # [*B, 6]
+        # exp(beta dnu) = [cos(|h|), sinc(|h| / pi) h] with h = beta dnu / 2 (geometry.axis_angle_to_quat)
+        half = delta[..., 3:]  # [*B, 3]
+        angle = torch.linalg.vector_norm(half, dim=-1, keepdim=True)  # [*B, 1]
+        dq = torch.cat([torch.cos(angle), torch.sinc(angle * consts.inv_pi) * half], -1)  # [*B, 4]
+        # [p + dp, exp(beta dnu) ∘ q] for interp = [p, q] is W(dq) interp + [dp, 0], with the block-diagonal
+        # W(dq) = diag(I_3, L(dq)) and L(dq) the left-multiplication matrix of dq (geometry.hamilton_signs)
+        if interp.ndim == 1:
+            w = torch.addmv(consts.w_offset, consts.w_map, dq).view(7, 7)  # [7, 7]
+            out = torch.addmv(torch.mv(consts.pad, delta), w, interp)  # [7]
+        else:
+            w = torch.addmm(consts.w_offset, dq.reshape(-1, 4), consts.w_map.T)  # [prod B, 49]
+            w = w.view(*dq.shape[:-1], 7, 7)  # [*B, 7, 7]
+            out = (w @ interp.unsqueeze(-1)).squeeze(-1) + delta @ consts.pad.T  # [*B, 7]
+        if consts.low is not None:  # position clipped to the env's bounds; the quaternion's are +-inf
+            out = torch.clamp(out, consts.low, consts.high)
+        return out if out.dtype == out_dtype else out.to(out_dtype)
 
-    def _pos_bounds(self, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        """Position part ``(low[:3], high[:3])`` of the env action bounds, cast like ``like`` (cached)."""
-        cache = self._pos_bounds_cache
-        if cache is None or cache[0].dtype != like.dtype or cache[0].device != like.device:
-            low, high = self._bounds(like)
-            if low is None:
-                return None
-            cache = self._pos_bounds_cache = (low[..., :3].contiguous(), high[..., :3].contiguous())
+    def _check(
+        self,
+        current: torch.Tensor,
+        nominal: torch.Tensor,
+        alpha: torch.Tensor,
+        beta: torch.Tensor,
+        consts: _PoseConstants,
+    ) -> tuple[bool, float | None, float | None]:
+        """The unit-norm checks and the gate's kind in one host read: ``(exact_gate, alpha_all, beta_all)``.
+
+        ``exact_gate``: every alpha is 0 or 1 (``alpha (alpha - 1) == 0``; < 0 inside (0, 1), > 0 outside
+        [0, 1], NaN for NaN). ``alpha_all``/``beta_all``: the value every row shares, else ``None``. An
+        unbatched env's 16 numbers are checked on the host; batched rows reduce to one ``[2, 5]`` read.
+        Without ``check_quaternions`` nothing is read but ``exact_gate``.
+        """
+        if not self.check_quaternions:
+            return not bool((alpha * (alpha - consts.one)).any()), None, None
+        if current.ndim == 1:  # unbatched: the numbers themselves
+            a, b = alpha.tolist()[0], beta.tolist()[0]
+            low = high = [_sq_norm(current.tolist()[3:]), _sq_norm(nominal.tolist()[3:]), a * (a - 1.0), a, b]
+        else:  # per row [|c_q|^2, |n_q|^2, alpha (alpha - 1), alpha, beta]: one product, one matrix product
+            stacked = torch.cat([current, nominal, alpha, beta], -1)  # [*B, 16]
+            features = torch.cat([stacked * (stacked - consts.alpha_one), stacked], -1)  # [*B, 32]
+            low, high = torch.aminmax((features @ consts.stats).reshape(-1, 5), dim=0)  # NaN propagates
+            low, high = low.tolist(), high.tolist()
+        for i, key in enumerate((self.current_pose_key, self.nominal_key)):
+            if not (low[i] >= _UNIT_SQ_LOW and high[i] <= _UNIT_SQ_HIGH):  # NaN and Inf fail too
+                norms = torch.linalg.vector_norm((current, nominal)[i][..., 3:], dim=-1).tolist()
+                raise ValueError(f"PoseComposition: {key!r} has a non-unit quaternion (norms {norms})")
+        uniform = [lo if lo == hi else None for lo, hi in zip(low[3:], high[3:])]
+        return low[2] == 0.0 and high[2] == 0.0, uniform[0], uniform[1]
+
+    def _constants(self, like: torch.Tensor) -> _PoseConstants:
+        """The per-step constants in ``like``'s dtype and device (cached: limits and bounds are fixed)."""
+        cache = self._consts_cache
+        if cache is None or cache.one.dtype != like.dtype or cache.one.device != like.device:
+            cache = _PoseConstants.build(self, like)
+            if cache.low is not None or self.parent is not None:  # standalone: the bounds may come later
+                self._consts_cache = cache
         return cache
 
-    def _max_delta(self, dtype: torch.dtype) -> torch.Tensor:
-        """``[dp_max, dnu_max]`` ``[6]`` in ``dtype`` (cached: the limits are fixed buffers)."""
-        cache = self._max_delta_cache
-        if cache is None or cache.dtype != dtype or cache.device != self.max_delta_pos.device:
-            cache = torch.cat([self.max_delta_pos, self.max_delta_rot]).to(dtype)
-            self._max_delta_cache = cache
-        return cache
+
+class _PoseConstants(NamedTuple):
+    one: torch.Tensor  # [1]
+    minus_one: torch.Tensor  # [1]
+    inv_pi: torch.Tensor  # [1]
+    max_delta_half: torch.Tensor  # [6]: [dp_max, dnu_max / 2]
+    w_offset: torch.Tensor  # [49]: diag(I_3, 0) flattened
+    w_map: torch.Tensor  # [49, 4]: dq -> diag(0, L(dq)) flattened
+    pad: torch.Tensor  # [7, 6]: delta -> [dp, 0]
+    alpha_one: torch.Tensor  # [16]: 1 at alpha's place in [current, nominal, alpha, beta]
+    stats: torch.Tensor  # [32, 5]: |c_q|^2, |n_q|^2, alpha (alpha - 1), alpha, beta from the features
+    low: torch.Tensor | None  # [*Bs, 7]: env position bounds, -inf for the quaternion
+    high: torch.Tensor | None
+
+    @classmethod
+    def build(cls, comp: PoseComposition, like: torch.Tensor) -> _PoseConstants:
+        kw = {"dtype": like.dtype, "device": like.device}
+        half = torch.cat([comp.max_delta_pos, 0.5 * comp.max_delta_rot]).to(**kw)
+        w_offset = torch.zeros(7, 7, **kw)
+        w_offset[:3, :3] = torch.eye(3, **kw)
+        # (a ∘ b)_k = sum_ij a_i b_j H[i, j, k], so L(a)[k, j] = sum_i a_i H[i, j, k]
+        signs = hamilton_signs().reshape(4, 4, 4).to(**kw)  # [i, j, k]
+        w_map = torch.zeros(7, 7, 4, **kw)
+        w_map[3:, 3:] = signs.permute(2, 1, 0)  # [k, j, i]
+        pad = torch.zeros(7, 6, **kw)
+        pad[:3, :3] = torch.eye(3, **kw)
+        alpha_one = torch.zeros(16, **kw)
+        alpha_one[14] = 1.0
+        stats = torch.zeros(32, 5, **kw)  # rows: [x (x - alpha_one), x] for x = [c, n, alpha, beta]
+        stats[3:7, 0] = stats[10:14, 1] = stats[14, 2] = stats[16 + 14, 3] = stats[16 + 15, 4] = 1.0
+        low, high = comp._bounds(like)
+        if low is not None:
+            inf = torch.full((*low.shape[:-1], 4), torch.inf, **kw)
+            low, high = torch.cat([low[..., :3], -inf], -1), torch.cat([high[..., :3], inf], -1)
+        one = torch.ones(1, **kw)
+        inv_pi = torch.full((1,), 1.0 / math.pi, **kw)
+        w_offset, w_map = w_offset.reshape(49), w_map.reshape(49, 4)
+        return cls(one, -one, inv_pi, half, w_offset, w_map, pad, alpha_one, stats, low, high)
 
 
 class ResidualAction(_InverseComposition):

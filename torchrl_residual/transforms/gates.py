@@ -72,6 +72,15 @@ class Gate(StateWriter):
         self._check_in_spec(observation_spec)
         return super().transform_observation_spec(observation_spec)
 
+    def _like(self, like: torch.Tensor, value: float) -> torch.Tensor:
+        """``value`` as a ``[1]`` tensor of ``like``'s dtype and device, cached (a Python number in a tensor
+        op costs a scalar wrap per call; the comparison rounds it to ``like``'s dtype either way)."""
+        cache = self.__dict__.get("_like_cache")
+        tensor = None if cache is None or cache[0] != value else cache[1]
+        if tensor is None or tensor.dtype != like.dtype or tensor.device != like.device:
+            cache = self._like_cache = (value, torch.tensor([value], dtype=like.dtype, device=like.device))
+        return cache[1]
+
     def _constant(self, tensordict: TensorDictBase, value: float) -> torch.Tensor:
         return torch.full((*tensordict.batch_size, 1), value, dtype=torch.float32, device=tensordict.device)
 
@@ -131,7 +140,7 @@ class VarianceGate(Gate):
 
     def gate(self, tensordict):
         std = require_key(tensordict, self.std_key, "VarianceGate")  # [*B, D]
-        beta = (std.amin(-1, keepdim=True) <= self.eps).to(torch.float32)  # [*B, 1]
+        beta = torch.le(std.amin(-1, keepdim=True), self._like(std, self.eps)).to(torch.float32)  # [*B, 1]
         return torch.ones_like(beta), beta
 
     def extra_repr(self):

@@ -64,10 +64,11 @@ class ProMPNominal(StateWriter):
     a start falls outside).
 
     The basis, the unconditioned std and the orientation are precomputed at the ``nominal_steps + 1``
-    phases the env can see; each env's mean is evaluated at its own phase with one einsum.
-    The grasp composition :math:`X_{TI} X_{IE}` (the maths of ``promp.interest_to_end_effector``) splits into
-    the ProMP position plus a phase-only offset :math:`R(q_{mean}(z)) p_{IE}` and the phase-only orientation
-    :math:`q_{mean}(z) \circ q_{IE}`; both are tabulated, so a step costs one gather and one einsum.
+    phases the env can see. The grasp composition :math:`X_{TI} X_{IE}` (the maths of
+    ``promp.interest_to_end_effector``) splits into the ProMP position plus a phase-only offset
+    :math:`R(q_{mean}(z)) p_{IE}` and the phase-only orientation :math:`q_{mean}(z) \circ q_{IE}`, so
+    everything a step writes is affine in the weights, :math:`M(z) \mu_w^* + o(z)`, with one matrix and one
+    offset per phase: a step costs one gather at each env's own phase and one matrix-vector product.
 
     Args:
         promp: a fitted, unbatched ``torchrl_residual.promp.ProMP`` over the 3-D position.
@@ -138,6 +139,10 @@ class ProMPNominal(StateWriter):
                 )
             self.dofs = weight_mean.shape[-1] // num_basis
             self.num_basis = num_basis
+            if self.dofs < 3:
+                raise ValueError(
+                    f"ProMPNominal: the ProMP must be over the 3-D position (D >= 3), got D = {self.dofs}"
+                )
             std = promp.std(z).reshape(nominal_steps + 1, self.dofs)  # [K+1, D]
             orient = orientation.orientation if hasattr(orientation, "orientation") else orientation
             quat = torch.as_tensor(orient(z)).reshape(nominal_steps + 1, 4)  # [K+1, 4]
@@ -164,32 +169,37 @@ class ProMPNominal(StateWriter):
             torch.cat([torch.zeros(nominal_steps + 1, 3), self.quat_table], -1),
             self.grasp.expand(nominal_steps + 1, 7),
         )  # [K+1, 7]
-        # one row per phase, gathered once per step: [basis N | grasp offset 3 | ee quat 4 | std D | phase 1]
-        phase = torch.arange(nominal_steps + 1, dtype=torch.float32) / nominal_steps  # [K+1]
-        step_table = torch.cat(
-            [basis.to(torch.float32), grasp_table, std.to(torch.float32), phase.unsqueeze(-1)], -1
-        )  # [K+1, N + 7 + D + 1]
-        self.register_buffer("step_table", step_table)
+        # Everything a step writes is affine in the weights: [nominal_pose 7 | nominal_std D | phase 1] =
+        # o(z) + E Phi_z^T mu_w, with the per-phase offset o(z) = [grasp offset 3, ee quat 4, std D, z] and
+        # E [7 + D + 1, D] placing the position; so a step gathers phi_z and o(z) and does one product.
+        k1, d = nominal_steps + 1, self.dofs
+        phase = torch.arange(k1, dtype=torch.float32) / nominal_steps  # [K+1]
+        offset = torch.cat([grasp_table, std.to(torch.float32), phase.unsqueeze(-1)], -1)  # [K+1, 7 + D + 1]
+        place = torch.zeros(d, 7)  # [D, 7]: the first three ProMP dimensions are the position
+        place[:3, :3] = torch.eye(3)
+        self.register_buffer("step_basis", basis.to(torch.float32).contiguous())  # [K+1, N]
+        self.register_buffer("step_offset", offset)
+        self.register_buffer("position_place", place)
 
     @property
     def basis_table(self) -> torch.Tensor:
         """Basis functions at the ``nominal_steps + 1`` phases ``[K+1, N]``."""
-        return self.step_table[:, : self.num_basis]
+        return self.step_basis
 
     @property
     def grasp_offset_table(self) -> torch.Tensor:
         """Grasp offset :math:`R(q_{mean}(z)) p_{IE}` ``[K+1, 3]``."""
-        return self.step_table[:, self.num_basis : self.num_basis + 3]
+        return self.step_offset[:, :3]
 
     @property
     def ee_quat_table(self) -> torch.Tensor:
         r"""End-effector orientation :math:`q_{mean}(z) \circ q_{IE}` ``[K+1, 4]``."""
-        return self.step_table[:, self.num_basis + 3 : self.num_basis + 7]
+        return self.step_offset[:, 3:7]
 
     @property
     def std_table(self) -> torch.Tensor:
         """Standard deviation of the unconditioned ProMP ``[K+1, D]``."""
-        return self.step_table[:, self.num_basis + 7 : self.num_basis + 7 + self.dofs]
+        return self.step_offset[:, 7 : 7 + self.dofs]
 
     # -- specs ---------------------------------------------------------------------------------------------
     def _new_specs(self, shape, device):
@@ -219,22 +229,43 @@ class ProMPNominal(StateWriter):
 
     def nominal(self, weights: torch.Tensor, step_count: torch.Tensor) -> dict[str, torch.Tensor]:
         """Phase, nominal pose and unconditioned std for weights ``[*B, D*N]`` and steps ``[*B, 1]``."""
+        pose, std, phase = self._evaluate(weights, step_count)
+        return {self.nominal_key: pose, self.std_key: std, self.phase_key: phase}
+
+    def _evaluate(self, weights: torch.Tensor, step_count: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """``(nominal_pose [*B, 7], nominal_std [*B, D], phase [*B, 1])`` from the phase tables."""
+        d, n = self.dofs, self.num_basis
+        if weights.ndim == 1 and step_count.device.type == "cpu":  # unbatched env: the phase index, a number
+            offset, matrix, std, phase = self._rows()[min(max(int(step_count), 0), self.nominal_steps)]
+            return torch.addmv(offset, matrix, weights), std.clone(), phase.clone()  # [7], [D], [1]
         idx = step_count.clamp(0, self.nominal_steps)  # [*B, 1]
         if idx.dtype != torch.int64:
             idx = idx.long()
-        row = self.step_table[idx.squeeze(-1)]  # [*B, N + 7 + D + 1], one gather of every phase-only part
-        n, d = self.num_basis, self.dofs
-        w = weights.reshape(*weights.shape[:-1], d, n)  # [*B, D, N]
-        pos = (w @ row[..., :n, None]).squeeze(-1)  # Phi_z^T mu_w, [*B, D]
-        if d != 3:
-            pos = pos[..., :3]
-        # X_TE = X_TI X_IE, with the phase-only parts tabulated at construction
-        ee_pose = torch.cat([pos + row[..., n : n + 3], row[..., n + 3 : n + 7]], -1)  # [*B, 7]
-        return {
-            self.nominal_key: ee_pose,
-            self.std_key: row[..., n + 7 : n + 7 + d],  # [*B, D]
-            self.phase_key: row[..., n + 7 + d :],  # z = t / T_nom, [*B, 1]
-        }
+        idx = idx[..., 0]  # [*B]
+        rows, phi = self.step_offset[idx], self.step_basis[idx]  # [*B, 8 + D], [*B, N]
+        position = (weights.unflatten(-1, (d, n)) @ phi.unsqueeze(-1)).squeeze(-1)  # Phi_z^T mu_w, [*B, D]
+        # X_TE = X_TI X_IE with X_TI = (Phi_z^T mu_w, q_mean(z)): position + tabulated grasp offset, quat
+        pose = rows[..., :7] + position @ self.position_place  # [*B, 7]
+        return pose, rows[..., 7 : 7 + d], rows[..., 7 + d :]
+
+    def _rows(self) -> list[tuple[torch.Tensor, ...]]:
+        """Per phase ``(o_pose [7], E Phi_z^T [7, D*N], std [D], phase [1])`` for the unbatched step; built
+        once and again only when the buffers are replaced (``.to()``), so a step indexes a Python list."""
+        cache = self.__dict__.get("_row_cache")
+        basis, offset = self.step_basis, self.step_offset
+        if cache is None or cache[0] is not basis or cache[1] is not offset:
+            d, n = self.dofs, self.num_basis
+            matrix = torch.zeros(basis.shape[0], 7, d * n, dtype=basis.dtype, device=basis.device)
+            for i in range(3):  # position i reads the basis weights of ProMP dimension i
+                matrix[:, i, i * n : (i + 1) * n] = basis
+            rows = [(o[:7], m, o[7 : 7 + d], o[7 + d :]) for m, o in zip(matrix, offset)]
+            cache = self._row_cache = (basis, offset, rows)
+        return cache[2]
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state.pop("_row_cache", None)  # views of the buffers, rebuilt on first use
+        return state
 
     def start_distance(self, start_position: torch.Tensor) -> torch.Tensor:
         """Mahalanobis distance ``[*B, 1]`` of start positions ``[*B, D]`` under the ProMP at z = 0."""
@@ -276,11 +307,15 @@ class ProMPNominal(StateWriter):
         return tensordict_reset
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        for key in self.state_keys:  # carry the per-env state from t to t+1
+        weights = require_key(tensordict, self.weights_key, "ProMPNominal")
+        next_tensordict.set(self.weights_key, weights)  # carry the per-env state from t to t+1
+        for key in (self.mahalanobis_key, self.in_distribution_key):
             next_tensordict.set(key, require_key(tensordict, key, "ProMPNominal"))
         step_count = require_key(next_tensordict, self.step_count_key, "ProMPNominal", 1)
-        for key, value in self.nominal(tensordict.get(self.weights_key), step_count).items():
-            next_tensordict.set(key, value)
+        pose, std, phase = self._evaluate(weights, step_count)
+        next_tensordict.set(self.nominal_key, pose)
+        next_tensordict.set(self.std_key, std)
+        next_tensordict.set(self.phase_key, phase)
         return next_tensordict
 
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
