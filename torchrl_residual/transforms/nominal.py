@@ -170,36 +170,41 @@ class ProMPNominal(StateWriter):
             self.grasp.expand(nominal_steps + 1, 7),
         )  # [K+1, 7]
         # Everything a step writes is affine in the weights: [nominal_pose 7 | nominal_std D | phase 1] =
-        # o(z) + E Phi_z^T mu_w, with the per-phase offset o(z) = [grasp offset 3, ee quat 4, std D, z] and
-        # E [7 + D + 1, D] placing the position; so a step gathers phi_z and o(z) and does one product.
-        k1, d = nominal_steps + 1, self.dofs
+        # o(z) + [S^T (mu_w * tile(phi_z)), 0], with the per-phase offset o(z) = [grasp offset 3, ee quat 4,
+        # std D, z] and S [D*N, 7] summing the first three weight blocks into the position. One table row
+        # per phase, [tile(phi_z) D*N | o(z) 8 + D], so a step gathers one row and does one product.
+        k1, n, d = nominal_steps + 1, num_basis, self.dofs
         phase = torch.arange(k1, dtype=torch.float32) / nominal_steps  # [K+1]
-        offset = torch.cat([grasp_table, std.to(torch.float32), phase.unsqueeze(-1)], -1)  # [K+1, 7 + D + 1]
-        place = torch.zeros(d, 7)  # [D, 7]: the first three ProMP dimensions are the position
-        place[:3, :3] = torch.eye(3)
-        self.register_buffer("step_basis", basis.to(torch.float32).contiguous())  # [K+1, N]
-        self.register_buffer("step_offset", offset)
-        self.register_buffer("position_place", place)
+        offset = torch.cat([grasp_table, std.to(torch.float32), phase.unsqueeze(-1)], -1)  # [K+1, 8 + D]
+        step_table = torch.cat([basis.to(torch.float32).repeat(1, d), offset], -1)  # [K+1, D*N + 8 + D]
+        position_sum = torch.zeros(d * n, 7)  # [D*N, 7]
+        for i in range(3):  # position i sums the weights of ProMP dimension i times the basis
+            position_sum[i * n : (i + 1) * n, i] = 1.0
+        self.register_buffer("step_table", step_table)
+        self.register_buffer("position_sum", position_sum)
 
     @property
     def basis_table(self) -> torch.Tensor:
         """Basis functions at the ``nominal_steps + 1`` phases ``[K+1, N]``."""
-        return self.step_basis
+        return self.step_table[:, : self.num_basis]
 
     @property
     def grasp_offset_table(self) -> torch.Tensor:
         """Grasp offset :math:`R(q_{mean}(z)) p_{IE}` ``[K+1, 3]``."""
-        return self.step_offset[:, :3]
+        dn = self.dofs * self.num_basis
+        return self.step_table[:, dn : dn + 3]
 
     @property
     def ee_quat_table(self) -> torch.Tensor:
         r"""End-effector orientation :math:`q_{mean}(z) \circ q_{IE}` ``[K+1, 4]``."""
-        return self.step_offset[:, 3:7]
+        dn = self.dofs * self.num_basis
+        return self.step_table[:, dn + 3 : dn + 7]
 
     @property
     def std_table(self) -> torch.Tensor:
         """Standard deviation of the unconditioned ProMP ``[K+1, D]``."""
-        return self.step_offset[:, 7 : 7 + self.dofs]
+        dn = self.dofs * self.num_basis
+        return self.step_table[:, dn + 7 : dn + 7 + self.dofs]
 
     # -- specs ---------------------------------------------------------------------------------------------
     def _new_specs(self, shape, device):
@@ -233,33 +238,30 @@ class ProMPNominal(StateWriter):
         return {self.nominal_key: pose, self.std_key: std, self.phase_key: phase}
 
     def _evaluate(self, weights: torch.Tensor, step_count: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """``(nominal_pose [*B, 7], nominal_std [*B, D], phase [*B, 1])`` from the phase tables."""
-        d, n = self.dofs, self.num_basis
+        """``(nominal_pose [*B, 7], nominal_std [*B, D], phase [*B, 1])`` from the phase table."""
+        d, dn = self.dofs, self.dofs * self.num_basis
         if weights.ndim == 1 and step_count.device.type == "cpu":  # unbatched env: the phase index, a number
             offset, matrix, std, phase = self._rows()[min(max(int(step_count), 0), self.nominal_steps)]
             return torch.addmv(offset, matrix, weights), std.clone(), phase.clone()  # [7], [D], [1]
         idx = step_count.clamp(0, self.nominal_steps)  # [*B, 1]
         if idx.dtype != torch.int64:
             idx = idx.long()
-        idx = idx[..., 0]  # [*B]
-        rows, phi = self.step_offset[idx], self.step_basis[idx]  # [*B, 8 + D], [*B, N]
-        position = (weights.unflatten(-1, (d, n)) @ phi.unsqueeze(-1)).squeeze(-1)  # Phi_z^T mu_w, [*B, D]
+        row = self.step_table[idx[..., 0]]  # [*B, D*N + 8 + D]
         # X_TE = X_TI X_IE with X_TI = (Phi_z^T mu_w, q_mean(z)): position + tabulated grasp offset, quat
-        pose = rows[..., :7] + position @ self.position_place  # [*B, 7]
-        return pose, rows[..., 7 : 7 + d], rows[..., 7 + d :]
+        pose = row[..., dn : dn + 7] + (weights * row[..., :dn]) @ self.position_sum  # [*B, 7]
+        return pose, row[..., dn + 7 : dn + 7 + d], row[..., dn + 7 + d :]
 
     def _rows(self) -> list[tuple[torch.Tensor, ...]]:
-        """Per phase ``(o_pose [7], E Phi_z^T [7, D*N], std [D], phase [1])`` for the unbatched step; built
-        once and again only when the buffers are replaced (``.to()``), so a step indexes a Python list."""
+        """Per phase ``(o_pose [7], S^T diag(tile(phi_z)) [7, D*N], std [D], phase [1])`` for an unbatched
+        step; built once, and again only when the buffers are replaced (``.to()``): a step indexes a list."""
         cache = self.__dict__.get("_row_cache")
-        basis, offset = self.step_basis, self.step_offset
-        if cache is None or cache[0] is not basis or cache[1] is not offset:
-            d, n = self.dofs, self.num_basis
-            matrix = torch.zeros(basis.shape[0], 7, d * n, dtype=basis.dtype, device=basis.device)
-            for i in range(3):  # position i reads the basis weights of ProMP dimension i
-                matrix[:, i, i * n : (i + 1) * n] = basis
-            rows = [(o[:7], m, o[7 : 7 + d], o[7 + d :]) for m, o in zip(matrix, offset)]
-            cache = self._row_cache = (basis, offset, rows)
+        table, position_sum = self.step_table, self.position_sum
+        if cache is None or cache[0] is not table or cache[1] is not position_sum:
+            d, dn = self.dofs, self.dofs * self.num_basis
+            matrix = position_sum.T * table[:, None, :dn]  # [K+1, 7, D*N]
+            e = dn + 7  # where the std starts
+            rows = [(r[dn:e], m, r[e : e + d], r[e + d :]) for m, r in zip(matrix, table)]
+            cache = self._row_cache = (table, position_sum, rows)
         return cache[2]
 
     def __getstate__(self):
