@@ -13,9 +13,12 @@ envs are stepped alternately, step by step, and every step is timed; the overhea
 the median step times (microseconds per ``step_and_maybe_reset`` call, one batched policy step) and its
 fraction of the bare step; the median of the paired per-step differences is printed too. The toy env
 (``torchrl_residual.testing.PoseLagEnv``) is measured at batch 1 and 64; the Panda env
-(``torchrl_residual.envs.make_env``) at batch 1 if it imports (``--no-panda`` skips it), together with the
-floor set by TorchRL's machinery: the same five-transform ``TransformedEnv`` whose nominal, gate and
-composition are no-ops (``panda_batch_1_empty_skeleton``).
+(``torchrl_residual.envs.make_env``) at batch 1 if it imports (``--no-panda`` skips it), ``steps / 2`` steps
+per repeat: with the variance gate of the stack (``eps`` 1 cm: the gate opens at step 19 of the synthetic
+ProMP's 80), with the gate open at every step (``panda_batch_1_gate_open``, ``eps`` 1 m: the composition
+always composes a residual) and the floor set by TorchRL's machinery, the same five-transform
+``TransformedEnv`` whose nominal, gate and composition are no-ops (``panda_batch_1_empty_skeleton``). Each
+measurement starts with 30 paired warm-up steps.
 
     .venv/bin/python benchmarks/transforms.py [--steps 200] [--repeats 7] [--no-panda]
 """
@@ -70,9 +73,9 @@ def _skeleton(env):
     )
 
 
-def _stack(env, promp, orientation):
+def _stack(env, promp, orientation, eps: float = 0.01):
     nominal = ProMPNominal(promp, orientation, nominal_steps=80)
-    return make_residual_env(env, nominal, VarianceGate(0.01), PoseComposition(0.01, 0.1), include_phase=True)
+    return make_residual_env(env, nominal, VarianceGate(eps), PoseComposition(0.01, 0.1), include_phase=True)
 
 
 def _paired_steps_us(stacked, bare, steps: int, seed: int) -> tuple[list[float], list[float]]:
@@ -103,10 +106,10 @@ def _paired_steps_us(stacked, bare, steps: int, seed: int) -> tuple[list[float],
     return stacked_us, bare_us
 
 
-def _measure(make_bare, steps, repeats, promp, orientation, skeleton: bool = False):
+def _measure(make_bare, steps, repeats, promp, orientation, skeleton: bool = False, eps: float = 0.01):
     bare = make_bare()
-    stacked = _skeleton(make_bare()) if skeleton else _stack(make_bare(), promp, orientation)
-    _paired_steps_us(stacked, bare, 10, 0)  # warm-up
+    stacked = _skeleton(make_bare()) if skeleton else _stack(make_bare(), promp, orientation, eps)
+    _paired_steps_us(stacked, bare, 30, 0)  # warm-up
     stacked_t, bare_t = [], []
     for seed in range(repeats):
         s, b = _paired_steps_us(stacked, bare, steps, seed)
@@ -149,9 +152,12 @@ def main() -> None:
         except Exception as err:  # the Panda env is optional here
             results["panda"] = f"unavailable: {type(err).__name__}: {err}"
         else:
-            steps = max(20, args.steps // 4)
+            steps = max(20, args.steps // 2)
             results["panda_batch_1"] = _measure(
                 lambda: make_env(seed=0), steps, args.repeats, promp, orientation
+            )
+            results["panda_batch_1_gate_open"] = _measure(  # beta = 1 at every step: the residual always acts
+                lambda: make_env(seed=0), steps, args.repeats, promp, orientation, eps=1.0
             )
             results["panda_batch_1_empty_skeleton"] = _measure(
                 lambda: make_env(seed=0), steps, args.repeats, promp, orientation, skeleton=True
