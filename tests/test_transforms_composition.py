@@ -299,9 +299,9 @@ def test_gate_outputs_are_observations_not_state():
 
 
 def test_unbatched_rows_match_the_batched_composition():
-    """An unbatched env reads its numbers on the host: alpha in {0, 1} is composed there (Python floats),
-    beta = 0 returns the end point, a fractional alpha takes the tensor path. Every row composed alone
-    equals the batched (tensor) result, and the exact cases stay exact."""
+    """An unbatched env takes a host-side path (gate read as numbers, no lerp at alpha in {0, 1}, nothing
+    composed at beta = 0, matrix-vector products): every row composed alone equals the batched result, and
+    the exact cases stay exact."""
     comp = PoseComposition(0.02, (0.1, 0.2, 0.3))
     alpha = torch.tensor([0.0, 1.0, 0.25, 1.5, -0.5, 1.0, 0.0, 0.75] * 2).unsqueeze(-1)  # [N, 1]
     beta = torch.tensor([0.0, 0.0, 1.0, 0.5, 1.0, 1.0, 1.0, 0.0] * 2).unsqueeze(-1)
@@ -320,12 +320,6 @@ def test_unbatched_rows_match_the_batched_composition():
     nan[4] = float("nan")
     with pytest.raises(ValueError, match="'nominal_pose'.*non-unit"):
         _compose(comp, CURRENT[0], nan, RESIDUAL[0], ONE[0], ONE[0])
-    # a residual that requires grad keeps the tensor path, and the gradient flows
-    residual = RESIDUAL[2].clone().requires_grad_()
-    row = _compose(comp, CURRENT[2], NOMINAL[2], residual, ONE[2], ONE[2])
-    torch.testing.assert_close(row, _compose(comp, CURRENT[2], NOMINAL[2], RESIDUAL[2], ONE[2], ONE[2]))
-    row.sum().backward()
-    assert residual.grad is not None and residual.grad.abs().sum() > 0
     # without the checks the same maths runs on the device (no host read)
     unchecked = PoseComposition(0.02, (0.1, 0.2, 0.3), check_quaternions=False)
     for i in range(N):

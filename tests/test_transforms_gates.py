@@ -46,21 +46,6 @@ def test_variance_gate_eq1():
     assert _ab(VarianceGate(eps=0.01), nominal_std=std)[1] == [0.0, 0.0, 1.0, 0.0]
 
 
-def test_variance_gate_unbatched_rows_match_the_batch():
-    """An unbatched env's gate is decided on the host: the same beta as the batched comparison, row by row,
-    with the threshold rounded to the std's dtype, the boundary included and NaN closing the gate."""
-    nan = float("nan")
-    std = torch.tensor([[0.05, 0.02, 0.03], [0.05, 0.011, 0.03], [0.011, 0.5, 0.5], [nan, 0.001, 0.5]])
-    for dtype in (torch.float32, torch.float64):
-        gate = VarianceGate(eps=0.011)
-        _, batched = _ab(gate, nominal_std=std.to(dtype))
-        assert batched == [0.0, 1.0, 1.0, 0.0]
-        for i in range(4):
-            td = gate(TensorDict({"nominal_std": std[i].to(dtype)}, batch_size=[]))
-            assert td["alpha"].tolist() == [1.0] and td["beta"].tolist() == [batched[i]]
-            assert td["beta"].dtype == torch.float32 and td["beta"].shape == (1,)
-
-
 def test_distance_gate():
     pose = torch.zeros(4, 7)
     pose[:, 3] = 1.0

@@ -162,14 +162,11 @@ class PoseComposition(_InverseComposition):
     The agent-facing action spec is ``Bounded(-1, 1, shape=[*B, 6])``; the env keeps its 7-D pose spec.
     The env action is recorded under ``record_key`` (at reset: the current pose, i.e. "hold").
 
-    Cost: the unit-norm checks and the gate's kind share one host read per step. When every row has the same
-    alpha in {0, 1} that end point is used as it is (no lerp), and when beta is also 0 the residual is not
-    composed at all (the env receives exactly the end point, whatever the residual holds). A batch is
-    composed with a few tensor operations: the exp map, then ``W(dq) [p, q] + [dp, 0]`` with the
-    block-diagonal ``W(dq) = diag(I_3, L(dq))`` (``L``: the quaternion left-multiplication matrix). An
-    unbatched CPU env with alpha in {0, 1} (and a residual without autograd) is composed on the host, in
-    Python floats, from the numbers the check read: its seven numbers would otherwise take about fifteen
-    tensor operations of several microseconds each. Both paths agree to float32 rounding.
+    A step is a few small tensor operations: the exp map, then ``W(dq) [p, q] + [dp, 0]`` with the
+    block-diagonal ``W(dq) = diag(I_3, L(dq))`` (``L``: the quaternion left-multiplication matrix). The
+    unit-norm checks and the gate's kind share one host read per step; when every row has the same alpha in
+    {0, 1} that end point is used as it is (no lerp), and when beta is also 0 the residual is not composed at
+    all (the env receives exactly the interpolant, whatever the residual holds).
 
     Args:
         max_delta_pos: position limit (m) of the residual, a number or 3 numbers.
@@ -237,7 +234,7 @@ class PoseComposition(_InverseComposition):
             x if x.dtype == dtype else x.to(dtype) for x in (nominal, alpha, beta, residual)
         )
         consts = self._constants(current)
-        exact_gate, alpha_all, beta_all, poses = self._check(current, nominal, alpha, beta, consts)
+        exact_gate, alpha_all, beta_all = self._check(current, nominal, alpha, beta, consts)
         # torch.lerp is exact at the end points: alpha = 1 gives the nominal, alpha = 0 the current pose,
         # so for the gates' usual alpha in {0, 1} its quaternion part is exactly c_q or n_q
         if alpha_all == 1.0 or alpha_all == 0.0:  # one end point for every row: that pose itself
@@ -256,8 +253,6 @@ class PoseComposition(_InverseComposition):
             else:
                 out = interp.clone() if interp is current or interp is nominal else interp
             return out if out.dtype == out_dtype else out.to(out_dtype)
-        elif poses is not None and self._host_path(residual, consts):
-            return self._compose_numbers(poses[int(alpha_all)], beta_all, residual, consts, out_dtype)
         # [dp, dnu / 2] = beta * clip(r) * [dp_max, dnu_max / 2]: the half angle feeds the exp map directly
         scale = consts.max_delta_half if beta_all == 1.0 else beta * consts.max_delta_half
         delta = torch.clamp(residual, consts.minus_one, consts.one) * scale  # [*B, 6]
@@ -285,23 +280,19 @@ class PoseComposition(_InverseComposition):
         alpha: torch.Tensor,
         beta: torch.Tensor,
         consts: _PoseConstants,
-    ) -> tuple[bool, float | None, float | None, tuple[list[float], list[float]] | None]:
-        """The unit-norm checks and the gate's kind in one host read.
+    ) -> tuple[bool, float | None, float | None]:
+        """The unit-norm checks and the gate's kind in one host read: ``(exact_gate, alpha_all, beta_all)``.
 
-        Returns ``(exact_gate, alpha_all, beta_all, poses)``. ``exact_gate``: every alpha is 0 or 1
-        (``alpha (alpha - 1) == 0``; < 0 inside (0, 1), > 0 outside [0, 1], NaN for NaN).
-        ``alpha_all``/``beta_all``: the value every row shares, else ``None``. An unbatched env's 16 numbers
-        are read and checked on the host and ``poses`` is ``(current, nominal)`` as lists; batched rows
-        reduce to one ``[2, 5]`` read (``poses`` is ``None``). Without ``check_quaternions`` nothing is read
-        but ``exact_gate``.
+        ``exact_gate``: every alpha is 0 or 1 (``alpha (alpha - 1) == 0``; < 0 inside (0, 1), > 0 outside
+        [0, 1], NaN for NaN). ``alpha_all``/``beta_all``: the value every row shares, else ``None``. An
+        unbatched env's 16 numbers are checked on the host; batched rows reduce to one ``[2, 5]`` read.
+        Without ``check_quaternions`` nothing is read but ``exact_gate``.
         """
         if not self.check_quaternions:
-            return not bool((alpha * (alpha - consts.one)).any()), None, None, None
-        poses = None
+            return not bool((alpha * (alpha - consts.one)).any()), None, None
         if current.ndim == 1:  # unbatched: the numbers themselves
-            poses = current.tolist(), nominal.tolist()
             a, b = alpha.tolist()[0], beta.tolist()[0]
-            low = high = [_sq_norm(poses[0][3:]), _sq_norm(poses[1][3:]), a * (a - 1.0), a, b]
+            low = high = [_sq_norm(current.tolist()[3:]), _sq_norm(nominal.tolist()[3:]), a * (a - 1.0), a, b]
         else:  # per row [|c_q|^2, |n_q|^2, alpha (alpha - 1), alpha, beta]: one product, one matrix product
             stacked = torch.cat([current, nominal, alpha, beta], -1)  # [*B, 16]
             features = torch.cat([stacked * (stacked - consts.alpha_one), stacked], -1)  # [*B, 32]
@@ -312,44 +303,7 @@ class PoseComposition(_InverseComposition):
                 norms = torch.linalg.vector_norm((current, nominal)[i][..., 3:], dim=-1).tolist()
                 raise ValueError(f"PoseComposition: {key!r} has a non-unit quaternion (norms {norms})")
         uniform = [lo if lo == hi else None for lo, hi in zip(low[3:], high[3:])]
-        return low[2] == 0.0 and high[2] == 0.0, uniform[0], uniform[1], poses
-
-    @staticmethod
-    def _host_path(residual: torch.Tensor, consts: _PoseConstants) -> bool:
-        """Whether an unbatched step may run on the host: CPU residual, no autograd, unbatched bounds."""
-        unbatched_bounds = consts.low is None or consts.low_list is not None
-        return residual.device.type == "cpu" and not residual.requires_grad and unbatched_bounds
-
-    def _compose_numbers(
-        self,
-        pose: list[float],
-        beta: float,
-        residual: torch.Tensor,
-        consts: _PoseConstants,
-        out_dtype: torch.dtype,
-    ) -> torch.Tensor:
-        """The composition of an unbatched env on the host, from the pose of the gate's end point (alpha in
-        {0, 1}) already read by :meth:`_check`: the same formulas as the tensor path, in float64, one result
-        tensor. Seven numbers would otherwise take about fifteen tensor operations of a few microseconds
-        each; the two paths agree to float32 rounding (tests)."""
-        r = residual.tolist()
-        d = [min(max(x, -1.0), 1.0) * (beta * m) for x, m in zip(r, consts.max_delta_half_list)]  # [dp, h]
-        hx, hy, hz = d[3], d[4], d[5]
-        angle = math.sqrt(hx * hx + hy * hy + hz * hz)
-        w = math.cos(angle)
-        s = math.sin(angle) / angle if angle > 0.0 else 1.0  # sinc: exp(beta dnu) = [w, s h]
-        x, y, z = s * hx, s * hy, s * hz
-        qw, qx, qy, qz = pose[3:]
-        out = [pose[0] + d[0], pose[1] + d[1], pose[2] + d[2]]
-        if consts.low_list is not None:  # clipped to the env's position bounds
-            out = [min(max(v, lo), hi) for v, lo, hi in zip(out, consts.low_list, consts.high_list)]
-        out += [  # exp(beta dnu) ∘ q, the Hamilton product
-            w * qw - x * qx - y * qy - z * qz,
-            w * qx + x * qw + y * qz - z * qy,
-            w * qy - x * qz + y * qw + z * qx,
-            w * qz + x * qy - y * qx + z * qw,
-        ]
-        return torch.tensor(out, dtype=out_dtype)
+        return low[2] == 0.0 and high[2] == 0.0, uniform[0], uniform[1]
 
     def _constants(self, like: torch.Tensor) -> _PoseConstants:
         """The per-step constants in ``like``'s dtype and device (cached: limits and bounds are fixed)."""
@@ -373,9 +327,6 @@ class _PoseConstants(NamedTuple):
     stats: torch.Tensor  # [32, 5]: |c_q|^2, |n_q|^2, alpha (alpha - 1), alpha, beta from the features
     low: torch.Tensor | None  # [*Bs, 7]: env position bounds, -inf for the quaternion
     high: torch.Tensor | None
-    max_delta_half_list: list[float]  # max_delta_half as numbers, for the unbatched host path
-    low_list: list[float] | None  # the position bounds as numbers (unbatched bounds only)
-    high_list: list[float] | None
 
     @classmethod
     def build(cls, comp: PoseComposition, like: torch.Tensor) -> _PoseConstants:
@@ -400,12 +351,7 @@ class _PoseConstants(NamedTuple):
         one = torch.ones(1, **kw)
         inv_pi = torch.full((1,), 1.0 / math.pi, **kw)
         w_offset, w_map = w_offset.reshape(49), w_map.reshape(49, 4)
-        unbatched = low is not None and low.ndim == 1
-        low_list, high_list = (low[:3].tolist(), high[:3].tolist()) if unbatched else (None, None)
-        return cls(
-            one, -one, inv_pi, half, w_offset, w_map, pad, alpha_one, stats, low, high,
-            half.tolist(), low_list, high_list,
-        )  # fmt: skip
+        return cls(one, -one, inv_pi, half, w_offset, w_map, pad, alpha_one, stats, low, high)
 
 
 class ResidualAction(_InverseComposition):

@@ -78,13 +78,8 @@ class Gate(StateWriter):
         cache = self.__dict__.get("_like_cache")
         tensor = None if cache is None or cache[0] != value else cache[1]
         if tensor is None or tensor.dtype != like.dtype or tensor.device != like.device:
-            tensor = torch.tensor([value], dtype=like.dtype, device=like.device)
-            cache = self._like_cache = (value, tensor, tensor.item())
+            cache = self._like_cache = (value, torch.tensor([value], dtype=like.dtype, device=like.device))
         return cache[1]
-
-    def _like_number(self) -> float:
-        """The last :meth:`_like` tensor as a Python number (its value rounded to that dtype)."""
-        return self._like_cache[2]
 
     def _constant(self, tensordict: TensorDictBase, value: float) -> torch.Tensor:
         return torch.full((*tensordict.batch_size, 1), value, dtype=torch.float32, device=tensordict.device)
@@ -145,12 +140,7 @@ class VarianceGate(Gate):
 
     def gate(self, tensordict):
         std = require_key(tensordict, self.std_key, "VarianceGate")  # [*B, D]
-        eps = self._like(std, self.eps)  # [1], rounded to std's dtype as a Python number in a comparison is
-        if std.ndim == 1 and std.device.type == "cpu":  # unbatched env: D numbers, decided on the host
-            values, threshold = std.tolist(), self._like_number()
-            is_open = all(v == v for v in values) and min(values) <= threshold  # NaN closes, as with amin
-            return torch.ones(1), torch.tensor([1.0 if is_open else 0.0])
-        beta = torch.le(std.amin(-1, keepdim=True), eps).to(torch.float32)  # [*B, 1]
+        beta = torch.le(std.amin(-1, keepdim=True), self._like(std, self.eps)).to(torch.float32)  # [*B, 1]
         return torch.ones_like(beta), beta
 
     def extra_repr(self):
