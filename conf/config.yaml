@@ -32,7 +32,7 @@ residual:                   # the residual stack (torchrl_residual.transforms), 
   pose_delta: false         # append the end-effector's motion over the last step (PoseDelta, 6) to the observation
   delta_scale: 0.001        # ... seen in units of 1 mm / 1 mrad
   hold_steps: 1             # the agent decides its residual every k policy steps and holds it (1 = 10 Hz)
-  obs_position_scale: 0.01  # the agent sees (ee_pose - ee goal pose) / scale: positions in cm ...
+  obs_position_scale: 0.01  # the agent sees (ee_pose - ee goal pose) / scale: positions in cm (or [sx, sy, sz]) ...
   obs_orientation_scale: 0.01  # ... and quaternion components in units of ~1.15 degrees (inputs of order 1)
 
 collector:

@@ -318,3 +318,15 @@ def test_reward_scale_touches_only_the_stored_reward():
     stored = prepare_for_replay(data, 6, reward_scale=0.1)
     assert torch.allclose(stored["next", "reward"], torch.full((4, 1), -0.1))
     assert torch.equal(data["next", "reward"], -torch.ones(4, 1))  # logged returns keep the paper's reward
+
+
+def test_observation_position_scale_per_axis():
+    _, env = _toy_env("adaptation=always", "residual.obs_position_scale=[0.002,0.004,0.01]")
+    td = env.rollout(3)
+    expected = td["ee_pose"][:, :3] / torch.tensor([0.002, 0.004, 0.01])  # toy goal at the origin
+    torch.testing.assert_close(td["observation"][:, :3], expected)
+    from torchrl_residual.training.config import validate_config
+
+    for bad in ("[0.01,0.01]", "[0.01,0,0.01]", "[a,b,c]"):
+        with pytest.raises(ValueError, match=r"residual\.obs_position_scale"):
+            validate_config(_cfg("env=toy", f"residual.obs_position_scale={bad}"))

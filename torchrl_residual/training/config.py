@@ -124,7 +124,16 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
         raise ValueError(
             f"residual.extra_obs_poses: expected distinct keys from {list(allowed)}, got {extra!r}"
         )
-    _num(cfg, "residual.obs_position_scale", 0.0, strict_low=True)
+    pos_scale = _get(cfg, "residual.obs_position_scale")
+    if isinstance(pos_scale, (list, tuple)):  # per axis (x, y, z of T)
+        if len(pos_scale) != 3 or any(
+            isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 for v in pos_scale
+        ):
+            raise ValueError(
+                f"residual.obs_position_scale: expected a positive number or 3 of them, got {pos_scale!r}"
+            )
+    else:
+        _num(cfg, "residual.obs_position_scale", 0.0, strict_low=True)
     _num(cfg, "residual.obs_orientation_scale", 0.0, strict_low=True)
 
     _int(cfg, "collector.frames_per_batch", 1)

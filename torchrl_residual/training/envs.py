@@ -158,8 +158,9 @@ def _goal_frames(base, grasp, res: dict) -> tuple[torch.Tensor, torch.Tensor, to
     identity = torch.tensor([0, 0, 0, 1, 0, 0, 0.0])
     goal = identity if goal is None else torch.as_tensor(goal, dtype=torch.float32)
     ee_goal = goal if grasp is None else pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
-    pos, rot = float(res["obs_position_scale"]), float(res["obs_orientation_scale"])
-    return goal, ee_goal, torch.tensor([pos] * 3 + [rot] * 4)
+    pos = res["obs_position_scale"]
+    pos = [float(v) for v in pos] if isinstance(pos, (list, tuple)) else [float(pos)] * 3
+    return goal, ee_goal, torch.tensor(pos + [float(res["obs_orientation_scale"])] * 4)
 
 
 def _observation_norm(
