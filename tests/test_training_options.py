@@ -11,7 +11,12 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_residual.training.agent import SACAgent, make_sac_agent
 from torchrl_residual.training.exploration import CorrelatedExploration
-from torchrl_residual.training.replay import n_step_returns, potential_shaping, prepare_for_replay
+from torchrl_residual.training.replay import (
+    action_penalty,
+    n_step_returns,
+    potential_shaping,
+    prepare_for_replay,
+)
 
 
 def _trajectory(T: int = 8, terminal: int | None = 4) -> TensorDict:
@@ -211,7 +216,8 @@ def test_extra_observation_poses_are_appended_and_normalised_around_the_goal():
         ("residual.rate=-1", "residual.rate"),
         ("agent.ensemble=mean", "agent.ensemble"),
         ("agent.num_qvalue_nets=1", "agent.num_qvalue_nets"),
-        ("agent.potential_shaping=1.0", "agent.potential_shaping"),  # the toy env has no paper reward
+        ("agent.potential_shaping=1.0", "agent.potential_shaping"),
+        ("agent.action_penalty=-1", "agent.action_penalty"),  # the toy env has no paper reward
     ],
 )
 def test_option_validation_names_the_key(override, key):
@@ -337,3 +343,16 @@ def test_redq_ensemble_trains_every_critic_and_the_actor_on_their_mean():
         SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), ensemble="redq", num_qvalue_nets=2)
     with pytest.raises(ValueError, match="num_qvalue_nets"):
         SACAgent.build(8, Bounded(-1.0, 1.0, shape=(6,)), num_qvalue_nets=1)
+
+
+def test_action_penalty_subtracts_the_squared_residual_from_the_stored_reward():
+    data = _trajectory(T=4, terminal=None)
+    data.set("action", torch.tensor([[0.0] * 6, [1.0] + [0.0] * 5, [0.5] * 6, [-1.0] * 6]))
+    out = action_penalty(data, 0.1)
+    torch.testing.assert_close(
+        out["next", "reward"].squeeze(-1), torch.tensor([0.0, 0.9, 2.0 - 0.15, 3 - 0.6])
+    )
+    assert torch.equal(data["next", "reward"].squeeze(-1), torch.arange(4.0))
+    assert action_penalty(data, 0.0) is data
+    with pytest.raises(ValueError, match="action_penalty"):
+        action_penalty(data, -1.0)

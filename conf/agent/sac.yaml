@@ -27,3 +27,4 @@ ensemble: sac               # sac (the paper's clipped double Q) | redq: REDQLos
 num_qvalue_nets: 2          # critics (the paper: 2; REDQ: 10)
 sub_sample_len: 2           # redq: critics whose minimum forms the TD target at each update
 potential_shaping: 0.0      # k > 0: shaped replay rewards, potential k r(s) / (1 - gamma) (Ng et al. 1999); logs stay unshaped
+action_penalty: 0.0         # c > 0: stored reward minus c ||a||^2 on the residual in [-1, 1]^6

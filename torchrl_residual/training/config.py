@@ -200,6 +200,7 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
         raise ValueError("agent.privileged_critic: only the ubongo env has a privileged_state")
     if _num(cfg, "agent.potential_shaping", 0.0) > 0 and _get(cfg, "env.name") != "ubongo":
         raise ValueError("agent.potential_shaping: only the ubongo env has the paper's reward to shape")
+    _num(cfg, "agent.action_penalty", 0.0)
     _bool(cfg, "agent.gated_only")
     _int(cfg, "agent.n_steps", 1)
     _num(cfg, "agent.actor_ema", 0.0, 1.0, strict_high=True)

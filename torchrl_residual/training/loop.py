@@ -37,7 +37,13 @@ from .envs import fit_nominal, make_training_env, reward_potential
 from .evaluation import evaluate, zero_residual_policy
 from .exploration import CorrelatedExploration, HeldResidual
 from .logging import MetricsHistory, make_logger, plot_learning_curves, plot_promp, write_summary, write_video
-from .replay import decision_transitions, make_replay_buffer, potential_shaping, prepare_for_replay
+from .replay import (
+    action_penalty,
+    decision_transitions,
+    make_replay_buffer,
+    potential_shaping,
+    prepare_for_replay,
+)
 
 __all__ = ["train", "EVAL_KEYS"]
 
@@ -274,6 +280,7 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
             n = data.numel()
             frames += n
             shaped = data if shaping is None else potential_shaping(data, shaping, cfg["agent"]["gamma"])
+            shaped = action_penalty(shaped, cfg["agent"]["action_penalty"])
             stored = prepare_for_replay(
                 decision_transitions(shaped, cfg["agent"]["gamma"], cfg["agent"]["n_steps"], hold),
                 act_spec.shape[-1],

@@ -22,6 +22,7 @@ __all__ = [
     "n_step_returns",
     "decision_transitions",
     "potential_shaping",
+    "action_penalty",
 ]
 
 _DONE_KEYS = ("done", "terminated", "truncated")
@@ -91,6 +92,27 @@ def potential_shaping(
     alive = 1.0 if terminated is None else (~terminated.reshape(reward.shape)).to(reward.dtype)
     out = data.copy()
     out.set(("next", "reward"), reward + gamma * alive * phi_next - phi)
+    return out
+
+
+def action_penalty(data: TensorDictBase, coef: float) -> TensorDictBase:
+    r"""``r' = r - coef ||a||^2`` on the agent's action in ``[-1, 1]^A``, in a copy (the stored reward only).
+
+    A quadratic cost on the residual (a common residual-RL regulariser): the critic then sees an exactly
+    known, state-independent curvature in the action, which bounds how far it extrapolates towards the corners
+    of the action box, where the actor otherwise parks saturated biases (``docs/training-notes.md``).
+
+    Raises:
+        ValueError: on a negative ``coef``.
+    """
+    if not coef >= 0:
+        raise ValueError(f"action_penalty: expected a coefficient >= 0, got {coef!r}")
+    if coef == 0:
+        return data
+    reward = data.get(("next", "reward"))  # [*B, T, 1]
+    cost = data.get("action").pow(2).sum(-1, keepdim=True).to(reward.dtype)  # [*B, T, 1]
+    out = data.copy()
+    out.set(("next", "reward"), reward - coef * cost)
     return out
 
 
