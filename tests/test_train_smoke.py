@@ -171,3 +171,18 @@ def test_train_py_ubongo_tiny_budget(tmp_path, adaptation):
 
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
+
+
+def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
+    from torchrl_residual.training.scripted import main
+
+    summary = train(_toy("always", "total_frames=200", "checkpoint.every_frames=100"), tmp_path)
+    out = main(["--policy", "checkpoint", "--run", str(tmp_path), "--episodes", "2"])
+    assert out["eval/success_rate"] == pytest.approx(summary["eval/success_rate"])
+    assert out["eval/return"] == pytest.approx(summary["eval/return"], abs=1e-3)  # the same final actor
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == out
+    with pytest.raises(ValueError, match="summary.json"):
+        main(["--policy", "checkpoint", "--run", str(tmp_path / "missing"), "--episodes", "1"])
+    (tmp_path / "checkpoint.pt").unlink()
+    with pytest.raises(ValueError, match="checkpoint.pt"):
+        main(["--policy", "checkpoint", "--run", str(tmp_path), "--episodes", "1"])

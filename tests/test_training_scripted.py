@@ -49,3 +49,18 @@ def test_cli_evaluates_a_scripted_residual_on_the_training_env(capsys):
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert printed == out and out["episodes"] == 2
     assert 0.0 <= out["eval/success_rate"] <= 1.0 and math.isfinite(out["eval/return"])
+
+
+def test_failure_modes_split_unsuccessful_episodes_by_the_final_height():
+    from torchrl_residual.training.scripted import failure_modes
+
+    pose = lambda z: [0.001, -0.002, z, 1.0, 0.0, 0.0, 0.0]  # noqa: E731
+    episodes = [
+        {"success": 1.0, "final_interest_pose": pose(0.002)},
+        {"success": 0.0, "final_interest_pose": pose(0.071)},  # on the wall top (two 3.5 cm cubes)
+        {"success": 0.0, "final_interest_pose": pose(0.015)},  # jammed inside the pocket
+        {"success": 0.0, "final_interest_pose": pose(0.053)},  # just above 1.5 cubes: rim
+        {"success": 0.0},  # no pose (the toy env): not counted
+    ]
+    assert failure_modes(episodes) == {"success": 1, "rim": 2, "stall": 1}
+    assert failure_modes(episodes, cube_size=0.05) == {"success": 1, "rim": 0, "stall": 3}  # threshold 75 mm

@@ -52,7 +52,11 @@ def episode_metrics(rollout: TensorDictBase, limit: int) -> dict[str, float]:
     success = bool(terminated.any())
     steps = int(terminated.float().argmax()) + 1 if success else limit
     ret = float(rollout.get(("next", "reward")).sum())
-    return {"success": float(success), "steps_to_success": float(steps), "return": ret}
+    out = {"success": float(success), "steps_to_success": float(steps), "return": ret}
+    final = rollout.get(("next", "interest_pose"), None)
+    if final is not None:  # the interest object's last pose in T [7], for failure analysis
+        out["final_interest_pose"] = final.reshape(-1, final.shape[-1])[-1].tolist()
+    return out
 
 
 def evaluate(

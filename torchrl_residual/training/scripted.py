@@ -14,9 +14,12 @@ clipped to ``[-1, 1]``: a deterministic residual of the paper's form that the re
 
     python -m torchrl_residual.training.scripted --policy feedback --gains 3 3 --episodes 30
     python -m torchrl_residual.training.scripted --policy constant --action 0 0 -0.66 0 0 0
+    python -m torchrl_residual.training.scripted --policy checkpoint --run outputs/<date>/<run>
 
-prints one JSON line (success rate, steps to success, return). Extra arguments are Hydra overrides of
-``conf/config.yaml``, so the env, gate and residual range are the training run's.
+prints one JSON line (success rate, steps to success, return, and how the episodes ended: see
+:func:`failure_modes`). Extra arguments are Hydra overrides of ``conf/config.yaml``, so the env, gate and
+residual range are the training run's; ``--policy checkpoint`` evaluates the deterministic actor of a
+training run's ``checkpoint.pt`` with the config in its ``summary.json`` (the overrides then apply on top).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from torchrl.envs import ObservationNorm, TransformedEnv
 
 from torchrl_residual.geometry import quat_difference, quat_normalize
 
-__all__ = ["feedback_residual", "constant_residual", "main"]
+__all__ = ["feedback_residual", "constant_residual", "failure_modes", "checkpoint_actor", "main"]
 
 
 def _transform(env: TransformedEnv, cls, in_key: str | None = None):
@@ -90,9 +93,63 @@ def constant_residual(action: Sequence[float]) -> TensorDictModule:
     return TensorDictModule(_Constant(value), in_keys=["observation"], out_keys=["action"])
 
 
+def failure_modes(episodes: list[dict], cube_size: float = 0.035) -> dict[str, int]:
+    """How evaluated episodes ended, from their final interest pose in T (``evaluate``'s per-episode dicts).
+
+    ``success``; ``rim``: not inserted and more than 1.5 cube sizes above the inserted pose, i.e. resting on
+    (or held above) the pocket's walls, the lateral failure; ``stall``: inside the pocket but not inserted
+    (jammed or creeping: too little force or a tilt). Episodes without a final pose are not counted.
+    """
+    modes = {"success": 0, "rim": 0, "stall": 0}
+    for episode in episodes:
+        pose = episode.get("final_interest_pose")
+        if pose is None:
+            continue
+        if episode["success"]:
+            modes["success"] += 1
+        else:
+            modes["rim" if pose[2] > 1.5 * cube_size else "stall"] += 1
+    return modes
+
+
+def checkpoint_actor(run_dir: str, env, cfg: dict):
+    """The deterministic actor of a training run (``<run_dir>/checkpoint.pt``) for the env ``env``."""
+    from .agent import SACAgent
+    from .checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from .loop import _AGENT_KEYS
+
+    path = os.path.join(run_dir, CHECKPOINT_NAME)
+    if not os.path.exists(path):
+        raise ValueError(
+            f"--run: no {CHECKPOINT_NAME} in {run_dir!r} (train with checkpoint.every_frames > 0)"
+        )
+    extra = None
+    if cfg["agent"]["privileged_critic"]:
+        extra = ("privileged_state", env.observation_spec["privileged_state"].shape[-1])
+    agent = SACAgent.build(
+        env.observation_spec["observation"],
+        env.full_action_spec_unbatched["action"],
+        critic_extra=extra,
+        **{k: cfg["agent"][k] for k in _AGENT_KEYS},
+    )
+    agent.load_state_dict(load_checkpoint(path)["agent"])
+    return agent.eval_actor
+
+
+def _run_config(run_dir: str) -> dict:
+    """The resolved config a training run wrote to its ``summary.json``."""
+    path = os.path.join(run_dir, "summary.json")
+    if not os.path.exists(path):
+        raise ValueError(f"--run: no summary.json in {run_dir!r}")
+    with open(path) as f:
+        return json.load(f)["config"]
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", choices=("zero", "constant", "feedback"), default="feedback")
+    policies = ("zero", "constant", "feedback", "checkpoint")
+    parser.add_argument("--policy", choices=policies, default="feedback")
+    parser.add_argument("--run", default=None, help="a training run's directory (--policy checkpoint)")
     parser.add_argument("--gains", type=float, nargs=2, default=(3.0, 3.0), metavar=("KP", "KR"))
     parser.add_argument("--action", type=float, nargs=6, default=None, help="the constant residual")
     parser.add_argument("--episodes", type=int, default=10)
@@ -107,13 +164,23 @@ def main(argv: list[str] | None = None) -> dict:
     from .evaluation import evaluate
 
     conf = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
+    run, groups = None, []
+    if args.policy == "checkpoint":
+        if args.run is None:
+            parser.error("--policy checkpoint needs --run DIR")
+        run = _run_config(args.run)
+        groups = [f"adaptation={run['adaptation']['name']}", f"env={run['env']['name']}"]
     with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
-        cfg = compose("config", overrides=["logger=none", *args.overrides])
+        cfg = compose("config", overrides=["logger=none", *groups, *([] if run else args.overrides)])
+    if run is not None:  # today's defaults, the run's own config, then the overrides (dotted keys)
+        cfg = OmegaConf.merge(cfg, OmegaConf.create(run), OmegaConf.from_dotlist(args.overrides))
     cfg = validate_config(OmegaConf.to_container(cfg, resolve=True))
     torch.set_num_threads(cfg["num_threads"])
     env = make_training_env(cfg, fit_nominal(cfg), seed=cfg["eval"]["seed"])
     if args.policy == "feedback":
         policy = feedback_residual(env, args.gains)
+    elif args.policy == "checkpoint":
+        policy = checkpoint_actor(args.run, env, cfg)
     else:
         action = args.action if args.policy == "constant" else [0.0] * 6
         if action is None:
@@ -128,6 +195,9 @@ def main(argv: list[str] | None = None) -> dict:
         "overrides": args.overrides,
         **{k: round(v, 4) for k, v in metrics.items() if k.startswith("eval/")},
     }
+    if any("final_interest_pose" in e for e in metrics["episodes"]):
+        scene = getattr(getattr(getattr(env, "base_env", None), "config", None), "scene", None)
+        out["modes"] = failure_modes(metrics["episodes"], getattr(scene, "cube_size", 0.035))
     print(json.dumps(out))
     env.close(raise_if_closed=False)
     return out
