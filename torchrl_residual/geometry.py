@@ -51,10 +51,6 @@ def hamilton_signs() -> torch.Tensor:
 
 
 _HAMILTON = {torch.float32: hamilton_signs(), torch.float64: hamilton_signs().double()}  # CPU copies
-# [16, 4], G[4 k + j, i] = H[4 i + j, k]: (G a).view(4, 4) is the left-multiplication matrix L(a)
-_HAMILTON_L = {
-    dtype: signs.reshape(4, 4, 4).permute(2, 1, 0).reshape(16, 4) for dtype, signs in _HAMILTON.items()
-}
 
 
 def quat_multiply(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
@@ -62,14 +58,8 @@ def quat_multiply(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
 
     The raw product is returned (no sign canonicalisation), so ``quat_multiply(q, identity) == q``.
     Computed as the outer product ``q1 q2^T`` times one ``[16, 4]`` sign matrix (two kernels instead of
-    the 16 products and 12 sums of ``pytorch_kinematics.quaternion_raw_multiply``, same values); two
-    unbatched CPU quaternions take ``L(q1) q2`` with the left-multiplication matrix ``L(q1) = (G q1)``
-    reshaped to ``[4, 4]`` (two matrix-vector products).
+    the 16 products and 12 sums of ``pytorch_kinematics.quaternion_raw_multiply``, same values).
     """
-    if q1.ndim == 1 and q2.ndim == 1 and q1.dtype == q2.dtype and q1.device.type == "cpu":
-        left = _HAMILTON_L.get(q1.dtype)
-        if left is not None and q2.device.type == "cpu":
-            return torch.mv(torch.mv(left, q1).view(4, 4), q2)  # [4]
     outer = (q1.unsqueeze(-1) * q2.unsqueeze(-2)).flatten(-2)  # [*B, 16]
     signs = _HAMILTON.get(outer.dtype) if outer.device.type == "cpu" else None
     if signs is None:

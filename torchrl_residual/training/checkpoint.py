@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from .envs import innermost_env
+
 __all__ = [
     "save_checkpoint",
     "load_checkpoint",
@@ -43,15 +45,9 @@ def set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
 
 
-def _base(env):
-    while hasattr(env, "base_env"):
-        env = env.base_env
-    return env
-
-
 def env_rng_state(env) -> dict[str, Any] | None:
     """The env's own random state: composer's ``RandomState`` (Ubongo) or the ``torch.Generator`` (toy)."""
-    base = _base(env)
+    base = innermost_env(env)
     composer_env = getattr(base, "composer_env", None)
     if composer_env is not None:
         return {"numpy": composer_env.random_state.get_state()}
@@ -64,7 +60,7 @@ def env_rng_state(env) -> dict[str, Any] | None:
 def set_env_rng_state(env, state: dict[str, Any] | None) -> None:
     if state is None:
         return
-    base = _base(env)
+    base = innermost_env(env)
     if "numpy" in state:
         base.composer_env.random_state.set_state(state["numpy"])
     if "torch" in state:

@@ -25,7 +25,7 @@ from torchrl.envs import CatTensors, ObservationNorm
 
 from torchrl_residual.geometry import pose_compose
 
-__all__ = ["NominalModel", "fit_nominal", "make_training_env", "reward_potential"]
+__all__ = ["NominalModel", "fit_nominal", "make_training_env", "reward_potential", "innermost_env"]
 
 
 @dataclass
@@ -187,7 +187,8 @@ def _observation_norm(
     return ObservationNorm(loc=loc, scale=scale, in_keys=["observation"], standard_normal=True)
 
 
-def _innermost(env):
+def innermost_env(env):
+    """The env under every ``TransformedEnv`` layer (the Ubongo or toy env itself)."""
     while hasattr(env, "base_env"):
         env = env.base_env
     return env
@@ -207,7 +208,7 @@ def reward_potential(cfg: dict, env) -> Callable[[torch.Tensor], torch.Tensor] |
     k = float(cfg["agent"].get("potential_shaping", 0.0))
     if k == 0.0:
         return None
-    base = _innermost(env)
+    base = innermost_env(env)
     weights = getattr(getattr(base, "config", None), "reward", None)
     if weights is None or not hasattr(base, "goal_pose"):
         raise ValueError("agent.potential_shaping: needs the ubongo env (its reward weights and goal pose)")

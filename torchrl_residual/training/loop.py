@@ -45,7 +45,7 @@ from .replay import (
     prepare_for_replay,
 )
 
-__all__ = ["train", "EVAL_KEYS"]
+__all__ = ["train", "build_agent", "EVAL_KEYS"]
 
 log = _pylogging.getLogger("torchrl_residual.training")
 EVAL_KEYS = ("eval/success_rate", "eval/steps_to_success", "eval/return")
@@ -70,6 +70,19 @@ _AGENT_KEYS = (
     "num_qvalue_nets",
     "sub_sample_len",
 )
+
+
+def build_agent(cfg: dict, env) -> SACAgent:
+    """The SAC agent of the validated config ``cfg`` for the training env ``env`` (its specs)."""
+    extra = None
+    if cfg["agent"]["privileged_critic"]:
+        extra = ("privileged_state", env.observation_spec["privileged_state"].shape[-1])
+    return SACAgent.build(
+        env.observation_spec["observation"],
+        env.full_action_spec_unbatched["action"],
+        critic_extra=extra,
+        **{k: cfg["agent"][k] for k in _AGENT_KEYS},
+    )
 
 
 def _seed_everything(seed: int) -> None:
@@ -187,13 +200,8 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
         return summary
 
     # ---- agent, replay buffer; resume if asked
-    obs_spec = env.observation_spec["observation"]
     act_spec = env.full_action_spec_unbatched["action"]
-    extra = None
-    if cfg["agent"]["privileged_critic"]:
-        extra = ("privileged_state", env.observation_spec["privileged_state"].shape[-1])
-    agent_kwargs = {k: cfg["agent"][k] for k in _AGENT_KEYS}
-    agent = SACAgent.build(obs_spec, act_spec, critic_extra=extra, **agent_kwargs)
+    agent = build_agent(cfg, env)
     hold = cfg["residual"]["hold_steps"]
     eval_policy = HeldResidual(agent.eval_actor, hold)  # the deterministic actor, deciding every `hold` steps
     batch_size = cfg["agent"]["batch_size"]

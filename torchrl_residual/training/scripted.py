@@ -114,24 +114,15 @@ def failure_modes(episodes: list[dict], cube_size: float = 0.035) -> dict[str, i
 
 def checkpoint_actor(run_dir: str, env, cfg: dict):
     """The deterministic actor of a training run (``<run_dir>/checkpoint.pt``) for the env ``env``."""
-    from .agent import SACAgent
     from .checkpoint import CHECKPOINT_NAME, load_checkpoint
-    from .loop import _AGENT_KEYS
+    from .loop import build_agent
 
     path = os.path.join(run_dir, CHECKPOINT_NAME)
     if not os.path.exists(path):
         raise ValueError(
             f"--run: no {CHECKPOINT_NAME} in {run_dir!r} (train with checkpoint.every_frames > 0)"
         )
-    extra = None
-    if cfg["agent"]["privileged_critic"]:
-        extra = ("privileged_state", env.observation_spec["privileged_state"].shape[-1])
-    agent = SACAgent.build(
-        env.observation_spec["observation"],
-        env.full_action_spec_unbatched["action"],
-        critic_extra=extra,
-        **{k: cfg["agent"][k] for k in _AGENT_KEYS},
-    )
+    agent = build_agent(cfg, env)
     agent.load_state_dict(load_checkpoint(path)["agent"])
     return agent.eval_actor
 
@@ -160,7 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
     from omegaconf import OmegaConf
 
     from .config import validate_config
-    from .envs import fit_nominal, make_training_env
+    from .envs import fit_nominal, innermost_env, make_training_env
     from .evaluation import evaluate
 
     conf = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
@@ -196,7 +187,7 @@ def main(argv: list[str] | None = None) -> dict:
         **{k: round(v, 4) for k, v in metrics.items() if k.startswith("eval/")},
     }
     if any("final_interest_pose" in e for e in metrics["episodes"]):
-        scene = getattr(getattr(getattr(env, "base_env", None), "config", None), "scene", None)
+        scene = getattr(getattr(innermost_env(env), "config", None), "scene", None)
         out["modes"] = failure_modes(metrics["episodes"], getattr(scene, "cube_size", 0.035))
     print(json.dumps(out))
     env.close(raise_if_closed=False)
