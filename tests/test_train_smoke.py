@@ -176,10 +176,13 @@ if __name__ == "__main__":
 def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
     from torchrl_residual.training.scripted import main
 
-    summary = train(_toy("always", "total_frames=200", "checkpoint.every_frames=100"), tmp_path)
+    # a held residual (evaluated through HeldResidual, as the run's own evaluation) and enough updates that
+    # the held and the unheld actor differ
+    cfg = _toy("always", "total_frames=600", "checkpoint.every_frames=300", "residual.hold_steps=2")
+    summary = train(cfg, tmp_path)
     out = main(["--policy", "checkpoint", "--run", str(tmp_path), "--episodes", "2"])
     assert out["eval/success_rate"] == pytest.approx(summary["eval/success_rate"])
-    assert out["eval/return"] == pytest.approx(summary["eval/return"], abs=1e-3)  # the same final actor
+    assert out["eval/return"] == pytest.approx(summary["eval/return"], abs=1e-4)  # printed to 4 decimals
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == out
     with pytest.raises(ValueError, match="summary.json"):
         main(["--policy", "checkpoint", "--run", str(tmp_path / "missing"), "--episodes", "1"])

@@ -115,6 +115,7 @@ def failure_modes(episodes: list[dict], cube_size: float = 0.035) -> dict[str, i
 def checkpoint_actor(run_dir: str, env, cfg: dict):
     """The deterministic actor of a training run (``<run_dir>/checkpoint.pt``) for the env ``env``."""
     from .checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from .exploration import HeldResidual
     from .loop import build_agent
 
     path = os.path.join(run_dir, CHECKPOINT_NAME)
@@ -124,7 +125,7 @@ def checkpoint_actor(run_dir: str, env, cfg: dict):
         )
     agent = build_agent(cfg, env)
     agent.load_state_dict(load_checkpoint(path)["agent"])
-    return agent.eval_actor
+    return HeldResidual(agent.eval_actor, cfg["residual"]["hold_steps"])  # as the run's own evaluation
 
 
 def _run_config(run_dir: str) -> dict:
