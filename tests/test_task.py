@@ -12,7 +12,7 @@ from dm_control import composer
 from torchrl_residual import geometry as geo
 from torchrl_residual.demos import StartRegion
 from torchrl_residual.envs import UbongoEnvConfig, UbongoInsertion, pose_reward
-from torchrl_residual.envs.controller import ImpedanceGains
+from torchrl_residual.envs.controller import ImpedanceGains, UnmodelledEffects
 from torchrl_residual.envs.kinematics import solve_ik
 
 
@@ -55,6 +55,8 @@ def env():
         ({"success_position_tol": -0.001}, "success_position_tol"),
         ({"jacobian_backend": "magic"}, "jacobian_backend"),
         ({"effects": {"grasp_yaw_error_deg": float("inf")}}, "grasp_yaw_error_deg"),
+        ({"effects": {"hand_force": (1.0, 2.0)}}, "hand_force"),
+        ({"effects": {"hand_force": (1.0, float("nan"), 0.0)}}, "hand_force"),
     ],
 )
 def test_config_rejects_bad_values_naming_the_key(d, key):
@@ -158,6 +160,22 @@ def test_action_is_clipped_to_workspace_and_normalised(env):
     target = torch.as_tensor(task.controller.target)
     np.testing.assert_allclose(target[:3], expected_w[:3], atol=1e-9)
     assert float(geo.quat_angle(target[3:], expected_w[3:])) < 1e-6
+
+
+def test_hand_force_shifts_the_low_gain_pose_by_force_over_stiffness():
+    # without joint friction the held TCP settles F / K_p away from its set-point, along the force in T
+    force, k_p = np.array([2.0, -1.0, 0.0]), 200.0
+    ends = []
+    for f in (np.zeros(3), force):
+        effects = UnmodelledEffects(joint_friction=False, hand_force=tuple(f))
+        e = _env(seed=1, effects=effects, max_steps=30)
+        hold = e.reset().observation["ee_pose"].copy()
+        for _ in range(25):
+            ts = e.step(hold)
+        ends.append(ts.observation["ee_pose"][:3].copy())
+        e.close()
+    shift = ends[1] - ends[0]
+    np.testing.assert_allclose(shift, force / k_p, atol=0.15 * np.linalg.norm(force) / k_p)
 
 
 # ---------------------------------------------------------------- episode end

@@ -227,9 +227,14 @@ class UnmodelledEffects:
         grasp_position_error: offset in metres, in the interest frame I, between the grasp the nominal and
             the observations assume and the real one (applied by the task, see :meth:`assumed_grasp`).
         grasp_yaw_error_deg: rotation about I's z axis of that offset, degrees.
+        hand_force: a constant external force on the hand, newtons, in the target frame T (a cable or hose
+            pulling on the tool; applied by the task at its centre of mass, never seen by the controller).
+            Under the low gains it shifts the TCP by about ``F / K_p`` (7.5 mm for 1.5 N at 200 N/m), the
+            same at every start: a systematic tracking error, unlike the start-dependent one of the joint
+            friction. Off (zero) by default.
 
     Raises:
-        ValueError: naming the field, for a non-finite or wrongly shaped grasp error.
+        ValueError: naming the field, for a non-finite or wrongly shaped grasp error or hand force.
     """
 
     unknown_block_mass: bool = True
@@ -237,8 +242,13 @@ class UnmodelledEffects:
     joint_friction_scale: float = 1.75
     grasp_position_error: tuple[float, float, float] = field(default=(0.001, -0.0005, 0.0))
     grasp_yaw_error_deg: float = 1.0
+    hand_force: tuple[float, float, float] = field(default=(0.0, 0.0, 0.0))
 
     def __post_init__(self):
+        force = np.asarray(self.hand_force, dtype=np.float64)
+        if force.shape != (3,) or not np.all(np.isfinite(force)):
+            raise ValueError(f"hand_force: expected 3 finite values in newtons, got {self.hand_force!r}")
+        object.__setattr__(self, "hand_force", tuple(float(v) for v in force))
         pos = np.asarray(self.grasp_position_error, dtype=np.float64)
         if pos.shape != (3,) or not np.all(np.isfinite(pos)):
             raise ValueError(

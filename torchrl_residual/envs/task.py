@@ -210,6 +210,10 @@ class UbongoInsertion(composer.Task):
         physics.forward()
         self._x_wt = self._site_pose_world(physics, self._board.target_site)
         self._x_tw = _pose_inv(self._x_wt)
+        rot_wt = np.empty(9)
+        mujoco.mju_quat2Mat(rot_wt, self._x_wt[3:])
+        self._hand_force_world = rot_wt.reshape(3, 3) @ np.asarray(cfg.effects.hand_force)  # [3], N in W
+        self._hand_body = physics.bind(self._panda.mjcf_model.find("body", "hand"))
         self._true_grasp = np.asarray(self._panda.grasp_pose(physics), dtype=np.float64)
         self._assumed_grasp = np.asarray(cfg.effects.assumed_grasp(self._true_grasp), dtype=np.float64)
         self._inv_assumed_grasp = _pose_inv(self._assumed_grasp)
@@ -248,6 +252,7 @@ class UbongoInsertion(composer.Task):
             )
         self._arm_qpos[:] = q
         self._arm_qvel[:] = 0.0
+        self._hand_body.xfrc_applied[:3] = self._hand_force_world  # the unmodelled pull (reset zeroes it)
         physics.forward()
         self._controller.reset(q, self._site_pose_world(physics, self._panda.tcp_site))
         self._step_count = 0
