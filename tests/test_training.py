@@ -237,6 +237,8 @@ def test_load_checkpoint_rejects_missing_and_foreign_files(tmp_path):
         ("agent.buffer_size=10", "agent.buffer_size"),
         ("logger.mode=sometimes", "logger.mode"),
         ("agent.target_entropy=high", "agent.target_entropy"),
+        ("agent.actor_hidden=[0]", "agent.actor_hidden"),
+        ("agent.actor_hidden=64", "agent.actor_hidden"),
     ],
 )
 def test_config_validation_names_the_key(override, key):

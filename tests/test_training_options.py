@@ -118,6 +118,25 @@ def test_critic_layer_norm_adds_one_layer_norm_per_hidden_layer():
     assert [m.normalized_shape for m in normed.modules() if isinstance(m, nn.LayerNorm)] == [(128,), (128,)]
 
 
+def test_linear_actor_is_affine_before_the_tanh_and_the_critic_keeps_its_hidden_layers():
+    torch.manual_seed(0)
+    actor, qvalue = make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)), actor_hidden=[], init_weight=0.5)
+    assert [m.in_features for m in actor.modules() if isinstance(m, nn.Linear)] == [8]
+    assert len([m for m in qvalue.modules() if isinstance(m, nn.Linear)]) == 3
+    x1, x2 = torch.randn(8), torch.randn(8)
+
+    def loc(x):
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            return actor(TensorDict({"observation": x}, []))["loc"]
+
+    # the pre-tanh mean of a mixture of inputs is the mixture of the means
+    torch.testing.assert_close(loc(0.3 * x1 + 0.7 * x2), 0.3 * loc(x1) + 0.7 * loc(x2))
+    small, _ = make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)), actor_hidden=[16])
+    assert [m.out_features for m in small.modules() if isinstance(m, nn.Linear)] == [16, 12]
+    with pytest.raises(ValueError, match="actor_hidden"):
+        make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)), actor_hidden=[0])
+
+
 def test_held_residual_decides_every_k_steps_and_redecides_at_episode_starts():
     from torchrl_residual.training.exploration import HeldResidual
 

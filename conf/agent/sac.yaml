@@ -1,5 +1,6 @@
 # SAC (paper Sec. IV-A): 2 x 128 ReLU actor and critics, learned alpha, Adam 3e-4, gamma 0.99, batch 100.
 hidden: [128, 128]
+actor_hidden: null          # null: the actor uses `hidden` (the paper's); [] = linear actor (a saturated P-law + bias)
 gamma: 0.99
 tau: 0.005                  # Polyak factor of the target critics
 alpha_init: 1.0

@@ -165,6 +165,7 @@ def make_sac_agent(
     critic_layer_norm: bool = False,
     critic: str = "mlp",
     critic_extra: tuple[str, int] | None = None,
+    actor_hidden: Sequence[int] | None = None,
 ) -> tuple[ProbabilisticActor, ValueOperator]:
     """Build the residual actor and one Q network (paper Sec. IV-A: two layers of 128 ReLU units).
 
@@ -186,6 +187,11 @@ def make_sac_agent(
         critic_layer_norm: a ``LayerNorm`` after each hidden linear layer of the Q network (Ball et al. 2023,
             RLPD): it bounds how far the critic extrapolates to actions the replay has not seen, the
             failure in which the actor drives the residual to a corner of its box.
+        actor_hidden: the actor's own hidden widths (``None``: ``hidden``, the paper's). ``[]`` makes the
+            actor linear in the observation before the tanh: mean and pre-softplus std are affine maps, so
+            the deterministic residual is a saturated proportional law plus a bias (the form of
+            :func:`~torchrl_residual.training.scripted.feedback_residual`), which cannot vary from state to
+            state the way a 128-unit MLP fitted to a noisy critic can.
 
     Returns:
         ``(actor, qvalue)``: a :class:`ProbabilisticActor` writing ``action`` (and ``loc``/``scale``), and a
@@ -196,13 +202,18 @@ def make_sac_agent(
     hidden = [int(h) for h in hidden]
     if not hidden or min(hidden) < 1:
         raise ValueError(f"hidden: expected positive layer widths, got {hidden}")
+    actor_hidden = hidden if actor_hidden is None else [int(h) for h in actor_hidden]
+    if actor_hidden and min(actor_hidden) < 1:
+        raise ValueError(f"actor_hidden: expected positive layer widths (or none), got {actor_hidden}")
     if not init_scale > scale_lb > 0:
         raise ValueError(f"init_scale/scale_lb: need init_scale > scale_lb > 0, got {init_scale}, {scale_lb}")
     if not init_weight >= 0:
         raise ValueError(f"init_weight: expected >= 0, got {init_weight}")
     act_dim = spec.shape[-1]
 
-    actor_mlp = MLP(in_features=obs_dim, out_features=2 * act_dim, num_cells=hidden, activation_class=nn.ReLU)
+    actor_mlp = MLP(
+        in_features=obs_dim, out_features=2 * act_dim, num_cells=actor_hidden, activation_class=nn.ReLU
+    )
     last = actor_mlp[-1]
     with torch.no_grad():
         last.weight.uniform_(-init_weight, init_weight)
@@ -409,6 +420,7 @@ class SACAgent:
         action_spec: TensorSpec,
         *,
         hidden: Sequence[int] = (128, 128),
+        actor_hidden: Sequence[int] | None = None,
         gamma: float = 0.99,
         tau: float = 0.005,
         alpha_init: float = 1.0,
@@ -444,6 +456,7 @@ class SACAgent:
             critic_layer_norm=critic_layer_norm,
             critic=critic,
             critic_extra=critic_extra,
+            actor_hidden=actor_hidden,
         )
         loss, updater = make_loss(
             actor,

@@ -172,6 +172,15 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
         or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden)
     ):
         raise ValueError(f"agent.hidden: expected a non-empty list of positive integers, got {hidden!r}")
+    actor_hidden = agent.get("actor_hidden")
+    if actor_hidden is not None and (
+        not isinstance(actor_hidden, list)
+        or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in actor_hidden)
+    ):
+        raise ValueError(
+            f"agent.actor_hidden: expected null or a list of positive integers ([] = linear), "
+            f"got {actor_hidden!r}"
+        )
     _num(cfg, "agent.gamma", 0.0, 1.0, strict_high=True)
     _num(cfg, "agent.tau", 0.0, 1.0, strict_low=True)
     _num(cfg, "agent.alpha_init", 0.0, strict_low=True)

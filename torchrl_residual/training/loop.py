@@ -51,6 +51,7 @@ log = _pylogging.getLogger("torchrl_residual.training")
 EVAL_KEYS = ("eval/success_rate", "eval/steps_to_success", "eval/return")
 _AGENT_KEYS = (
     "hidden",
+    "actor_hidden",
     "gamma",
     "tau",
     "alpha_init",
