@@ -33,7 +33,8 @@ residual:                   # the residual stack (torchrl_residual.transforms), 
   delta_scale: 0.001        # ... seen in units of 1 mm / 1 mrad
   hold_steps: 1             # the agent decides its residual every k policy steps and holds it (1 = 10 Hz)
   obs_position_scale: 0.01  # the agent sees (ee_pose - ee goal pose) / scale: positions in cm (or [sx, sy, sz]) ...
-  obs_orientation_scale: 0.01  # ... and quaternion components in units of ~1.15 degrees (inputs of order 1)
+  obs_orientation_scale: 0.01  # ... and quaternion components in units of ~1.15 degrees (lateral and angles of
+                               # order 1, z from about 17 to 0; [0.03,0.03,0.1] / 0.05 give unit-order inputs)
 
 collector:
   frames_per_batch: 50      # frames collected between update phases
