@@ -180,6 +180,10 @@ def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
     # the held and the unheld actor differ
     cfg = _toy("always", "total_frames=600", "checkpoint.every_frames=300", "residual.hold_steps=2")
     summary = train(cfg, tmp_path)
+    # the default run logs to W&B: its logger keys must not break the re-evaluation (which logs nothing)
+    on_disk = json.loads((tmp_path / "summary.json").read_text())
+    on_disk["config"]["logger"] = {"backend": "wandb", "mode": "offline", "project": "torchrl-residual"}
+    (tmp_path / "summary.json").write_text(json.dumps(on_disk))
     out = main(["--policy", "checkpoint", "--run", str(tmp_path), "--episodes", "2"])
     assert out["eval/success_rate"] == pytest.approx(summary["eval/success_rate"])
     assert out["eval/return"] == pytest.approx(summary["eval/return"], abs=1e-4)  # printed to 4 decimals

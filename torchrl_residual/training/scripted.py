@@ -36,7 +36,15 @@ from torchrl.envs import ObservationNorm, TransformedEnv
 
 from torchrl_residual.geometry import quat_difference, quat_normalize
 
-__all__ = ["feedback_residual", "constant_residual", "failure_modes", "checkpoint_actor", "main"]
+__all__ = [
+    "feedback_residual",
+    "constant_residual",
+    "failure_modes",
+    "checkpoint_agent",
+    "checkpoint_actor",
+    "setup",
+    "main",
+]
 
 
 def _transform(env: TransformedEnv, cls, in_key: str | None = None):
@@ -112,10 +120,10 @@ def failure_modes(episodes: list[dict], cube_size: float = 0.035) -> dict[str, i
     return modes
 
 
-def checkpoint_actor(run_dir: str, env, cfg: dict):
-    """The deterministic actor of a training run (``<run_dir>/checkpoint.pt``) for the env ``env``."""
+def checkpoint_agent(run_dir: str, env, cfg: dict):
+    """The trained :class:`~torchrl_residual.training.agent.SACAgent` (actor and critics) of a training run
+    (``<run_dir>/checkpoint.pt``) for the env ``env``."""
     from .checkpoint import CHECKPOINT_NAME, load_checkpoint
-    from .exploration import HeldResidual
     from .loop import build_agent
 
     path = os.path.join(run_dir, CHECKPOINT_NAME)
@@ -125,6 +133,14 @@ def checkpoint_actor(run_dir: str, env, cfg: dict):
         )
     agent = build_agent(cfg, env)
     agent.load_state_dict(load_checkpoint(path)["agent"])
+    return agent
+
+
+def checkpoint_actor(run_dir: str, env, cfg: dict):
+    """The deterministic actor of a training run (``<run_dir>/checkpoint.pt``) for the env ``env``."""
+    from .exploration import HeldResidual
+
+    agent = checkpoint_agent(run_dir, env, cfg)
     return HeldResidual(agent.eval_actor, cfg["residual"]["hold_steps"])  # as the run's own evaluation
 
 
@@ -137,23 +153,30 @@ def _run_config(run_dir: str) -> dict:
         return json.load(f)["config"]
 
 
-def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``--policy`` / ``--run`` / ``--gains`` / ``--action`` arguments and the Hydra overrides."""
     policies = ("zero", "constant", "feedback", "checkpoint")
     parser.add_argument("--policy", choices=policies, default="feedback")
     parser.add_argument("--run", default=None, help="a training run's directory (--policy checkpoint)")
     parser.add_argument("--gains", type=float, nargs=2, default=(3.0, 3.0), metavar=("KP", "KR"))
     parser.add_argument("--action", type=float, nargs=6, default=None, help="the constant residual")
-    parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("overrides", nargs="*", help="Hydra overrides of conf/config.yaml")
-    args = parser.parse_args(argv)
+
+
+def setup(args: argparse.Namespace, parser: argparse.ArgumentParser):
+    """The validated config, the training env (eval seed) and the policy the arguments name.
+
+    Returns:
+        ``(cfg, env, policy, agent)``; ``agent`` is the run's SAC agent for ``--policy checkpoint``, else
+        ``None``.
+    """
     os.environ.setdefault("MUJOCO_GL", "egl")
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
     from .config import validate_config
-    from .envs import fit_nominal, innermost_env, make_training_env
-    from .evaluation import evaluate
+    from .envs import fit_nominal, make_training_env
+    from .exploration import HeldResidual
 
     conf = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
     run, groups = None, []
@@ -161,6 +184,7 @@ def main(argv: list[str] | None = None) -> dict:
         if args.run is None:
             parser.error("--policy checkpoint needs --run DIR")
         run = _run_config(args.run)
+        run.pop("logger", None)  # evaluation logs nothing (a W&B run's keys are not in logger=none)
         groups = [f"adaptation={run['adaptation']['name']}", f"env={run['env']['name']}"]
     with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
         cfg = compose("config", overrides=["logger=none", *groups, *([] if run else args.overrides)])
@@ -169,15 +193,29 @@ def main(argv: list[str] | None = None) -> dict:
     cfg = validate_config(OmegaConf.to_container(cfg, resolve=True))
     torch.set_num_threads(cfg["num_threads"])
     env = make_training_env(cfg, fit_nominal(cfg), seed=cfg["eval"]["seed"])
+    agent = None
     if args.policy == "feedback":
         policy = feedback_residual(env, args.gains)
     elif args.policy == "checkpoint":
-        policy = checkpoint_actor(args.run, env, cfg)
+        agent = checkpoint_agent(args.run, env, cfg)
+        policy = HeldResidual(agent.eval_actor, cfg["residual"]["hold_steps"])  # as the run's own evaluation
     else:
         action = args.action if args.policy == "constant" else [0.0] * 6
         if action is None:
             parser.error("--policy constant needs --action (6 numbers)")
         policy = constant_residual(action)
+    return cfg, env, policy, agent
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_policy_arguments(parser)
+    parser.add_argument("--episodes", type=int, default=10)
+    args = parser.parse_args(argv)
+    from .envs import innermost_env
+    from .evaluation import evaluate
+
+    cfg, env, policy, _ = setup(args, parser)
     metrics = evaluate(env, policy, args.episodes, cfg["eval"]["seed"])
     out = {
         "policy": args.policy,
