@@ -210,9 +210,8 @@ class UbongoInsertion(composer.Task):
         physics.forward()
         self._x_wt = self._site_pose_world(physics, self._board.target_site)
         self._x_tw = _pose_inv(self._x_wt)
-        rot_wt = np.empty(9)
-        mujoco.mju_quat2Mat(rot_wt, self._x_wt[3:])
-        self._hand_force_world = rot_wt.reshape(3, 3) @ np.asarray(cfg.effects.hand_force)  # [3], N in W
+        self._hand_force_world = np.empty(3)  # [3], the pull in W (N)
+        mujoco.mju_rotVecQuat(self._hand_force_world, np.asarray(cfg.effects.hand_force), self._x_wt[3:])
         self._hand_body = physics.bind(self._panda.mjcf_model.find("body", "hand"))
         self._true_grasp = np.asarray(self._panda.grasp_pose(physics), dtype=np.float64)
         self._assumed_grasp = np.asarray(cfg.effects.assumed_grasp(self._true_grasp), dtype=np.float64)

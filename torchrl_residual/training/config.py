@@ -165,18 +165,18 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
         _int(cfg, "env.video.width", 16)
 
     agent = _get(cfg, "agent")
-    hidden = agent.get("hidden") if isinstance(agent, Mapping) else None
-    if (
-        not isinstance(hidden, list)
-        or not hidden
-        or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in hidden)
-    ):
+    agent = agent if isinstance(agent, Mapping) else {}
+
+    def widths(value) -> bool:  # a list of positive layer widths
+        return isinstance(value, list) and all(
+            isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in value
+        )
+
+    hidden = agent.get("hidden")
+    if not (widths(hidden) and hidden):
         raise ValueError(f"agent.hidden: expected a non-empty list of positive integers, got {hidden!r}")
     actor_hidden = agent.get("actor_hidden")
-    if actor_hidden is not None and (
-        not isinstance(actor_hidden, list)
-        or any(isinstance(h, bool) or not isinstance(h, int) or h < 1 for h in actor_hidden)
-    ):
+    if actor_hidden is not None and not widths(actor_hidden):
         raise ValueError(
             f"agent.actor_hidden: expected null or a list of positive integers ([] = linear), "
             f"got {actor_hidden!r}"

@@ -136,26 +136,27 @@ def replay_deviations(
             if held:
                 record["held"] = []
             obs, act = base.get("observation")[at[0, 0]], base.get("action")[at[0, 0]]  # [D], [A]
-            if critic is not None:
-                record["q"] = critic(obs[None], act[None]).mean(0).item()
             for coord in range(act.shape[-1]):
                 for sign in (1.0, -1.0):
                     for kind in ("one", "held") if held else ("one",):
                         dev.set(int(step), coord, sign * delta, kind == "held")
                         out = _replay(env, dev, seed + int(start), limit)
-                        entry = {
-                            "coord": coord,
-                            "delta": sign * delta,
-                            "dG": return_to_go(out, int(step), gamma) - g0,
-                            "success": bool(out.get(("next", "terminated")).reshape(-1)[-1]),
-                        }
-                        if kind == "one" and critic is not None:
-                            moved = act.clone()
-                            moved[coord] = (moved[coord] + sign * delta).clamp(-1.0, 1.0)
-                            pair = torch.stack([moved, act])  # [2, A]
-                            q = critic(obs.expand(2, -1), pair).mean(0)  # [2]
-                            entry["dQ"] = float(q[0] - q[1])
-                        record[kind].append(entry)
+                        record[kind].append(
+                            {
+                                "coord": coord,
+                                "delta": sign * delta,
+                                "dG": return_to_go(out, int(step), gamma) - g0,
+                                "success": bool(out.get(("next", "terminated")).reshape(-1)[-1]),
+                            }
+                        )
+            if critic is not None:  # Q at the base action and at every one-step deviation, in one batch
+                actions = act.repeat(len(record["one"]) + 1, 1)  # [1 + 2A, A]
+                for i, entry in enumerate(record["one"], start=1):
+                    actions[i, entry["coord"]] = (act[entry["coord"]] + entry["delta"]).clamp(-1.0, 1.0)
+                q = critic(obs.expand(actions.shape[0], -1), actions).mean(0)  # [1 + 2A]
+                record["q"] = float(q[0])
+                for i, entry in enumerate(record["one"], start=1):
+                    entry["dQ"] = float(q[i] - q[0])
             records.append(record)
     return records
 

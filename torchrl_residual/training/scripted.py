@@ -41,7 +41,6 @@ __all__ = [
     "constant_residual",
     "failure_modes",
     "checkpoint_agent",
-    "checkpoint_actor",
     "setup",
     "main",
 ]
@@ -134,14 +133,6 @@ def checkpoint_agent(run_dir: str, env, cfg: dict):
     agent = build_agent(cfg, env)
     agent.load_state_dict(load_checkpoint(path)["agent"])
     return agent
-
-
-def checkpoint_actor(run_dir: str, env, cfg: dict):
-    """The deterministic actor of a training run (``<run_dir>/checkpoint.pt``) for the env ``env``."""
-    from .exploration import HeldResidual
-
-    agent = checkpoint_agent(run_dir, env, cfg)
-    return HeldResidual(agent.eval_actor, cfg["residual"]["hold_steps"])  # as the run's own evaluation
 
 
 def _run_config(run_dir: str) -> dict:
