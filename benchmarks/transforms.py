@@ -16,11 +16,14 @@ fraction of the bare step; the median of the paired per-step differences is prin
 (``torchrl_residual.envs.make_env``) at batch 1 if it imports (``--no-panda`` skips it), ``steps / 2`` steps
 per repeat: with the variance gate of the stack (``eps`` 1 cm: the gate opens at step 19 of the synthetic
 ProMP's 80), with the gate open at every step (``panda_batch_1_gate_open``, ``eps`` 1 m: the composition
-always composes a residual) and the floor set by TorchRL's machinery, the same five-transform
-``TransformedEnv`` whose nominal, gate and composition are no-ops (``panda_batch_1_empty_skeleton``). Each
-measurement starts with 30 paired warm-up steps.
+always composes a residual) and two floors set by TorchRL's machinery: the same five-transform
+``TransformedEnv`` whose nominal, gate and composition are no-ops (``panda_batch_1_empty_skeleton``), and a
+``TransformedEnv`` with no transform at all (``panda_batch_1_transformed_env``), the cost of any transformed
+env. The Panda env is also measured batched, as ``SerialEnv(--panda-batch)`` of seeded Panda envs under the
+stack (``panda_serial_64``, ``steps / 4`` steps per repeat; ``--panda-batch 0`` skips it). Each measurement
+starts with 30 paired warm-up steps (5 for the serial env).
 
-    .venv/bin/python benchmarks/transforms.py [--steps 200] [--repeats 7] [--no-panda]
+    .venv/bin/python benchmarks/transforms.py [--steps 200] [--repeats 7] [--no-panda] [--panda-batch 64]
 """
 
 from __future__ import annotations
@@ -35,7 +38,7 @@ import warnings
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
-from torchrl.envs import CatTensors, Compose, RewardSum, TransformedEnv  # noqa: E402
+from torchrl.envs import CatTensors, Compose, RewardSum, SerialEnv, TransformedEnv  # noqa: E402
 from torchrl.envs.transforms import Transform  # noqa: E402
 
 from torchrl_residual.testing import PoseLagEnv, synthetic_promp  # noqa: E402
@@ -92,13 +95,13 @@ def _paired_steps_us(stacked, bare, steps: int, seed: int) -> tuple[list[float],
     dtype = bare.full_action_spec["action"].dtype
     clock = time.perf_counter
     stacked_us, bare_us = [], []
-    skeleton = "env_action" not in stacked.observation_spec.keys()  # the skeleton: hold the current pose
+    holds = "env_action" not in stacked.observation_spec.keys()  # no composition (floors): hold the pose
     for _ in range(steps):
-        td_s.set("action", td_s.get("ee_pose").to(dtype) if skeleton else zero)
+        td_s.set("action", td_s.get("ee_pose").to(dtype) if holds else zero)
         start = clock()
         out, td_s = stacked.step_and_maybe_reset(td_s)
         stacked_us.append((clock() - start) * 1e6)
-        sent = out.get("action") if skeleton else out.get(("next", "env_action"))
+        sent = out.get("action") if holds else out.get(("next", "env_action"))
         td_b.set("action", sent.to(dtype))
         start = clock()
         _, td_b = bare.step_and_maybe_reset(td_b)
@@ -106,10 +109,11 @@ def _paired_steps_us(stacked, bare, steps: int, seed: int) -> tuple[list[float],
     return stacked_us, bare_us
 
 
-def _measure(make_bare, steps, repeats, promp, orientation, skeleton: bool = False, eps: float = 0.01):
+def _measure(make_bare, steps, repeats, promp, orientation, wrap=None, eps: float = 0.01, warm_up: int = 30):
+    """Paired timing of ``wrap(env)`` (default: the residual stack) against the bare env."""
     bare = make_bare()
-    stacked = _skeleton(make_bare()) if skeleton else _stack(make_bare(), promp, orientation, eps)
-    _paired_steps_us(stacked, bare, 30, 0)  # warm-up
+    stacked = wrap(make_bare()) if wrap is not None else _stack(make_bare(), promp, orientation, eps)
+    _paired_steps_us(stacked, bare, warm_up, 0)
     stacked_t, bare_t = [], []
     for seed in range(repeats):
         s, b = _paired_steps_us(stacked, bare, steps, seed)
@@ -133,6 +137,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=200)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--no-panda", action="store_true")
+    parser.add_argument("--panda-batch", type=int, default=64, help="SerialEnv size of the batched Panda run")
     args = parser.parse_args()
     torch.set_num_threads(1)
     warnings.simplefilter("ignore")
@@ -160,8 +165,21 @@ def main() -> None:
                 lambda: make_env(seed=0), steps, args.repeats, promp, orientation, eps=1.0
             )
             results["panda_batch_1_empty_skeleton"] = _measure(
-                lambda: make_env(seed=0), steps, args.repeats, promp, orientation, skeleton=True
+                lambda: make_env(seed=0), steps, args.repeats, promp, orientation, wrap=_skeleton
             )
+            results["panda_batch_1_transformed_env"] = _measure(
+                lambda: make_env(seed=0), steps, args.repeats, promp, orientation, wrap=TransformedEnv
+            )
+            n = args.panda_batch
+            if n > 0:
+                results[f"panda_serial_{n}"] = _measure(
+                    lambda: SerialEnv(n, [lambda i=i: make_env(seed=i) for i in range(n)]),
+                    max(10, args.steps // 4),
+                    args.repeats,
+                    promp,
+                    orientation,
+                    warm_up=5,
+                )
     print(json.dumps(results, indent=2))
 
 
