@@ -314,9 +314,7 @@ def test_reward_scale_touches_only_the_stored_reward():
 
     from torchrl_residual.training.replay import prepare_for_replay
 
-    data = TensorDict(
-        {"action": torch.zeros(4, 6), ("next", "reward"): -torch.ones(4, 1)}, batch_size=[4]
-    )
+    data = TensorDict({"action": torch.zeros(4, 6), ("next", "reward"): -torch.ones(4, 1)}, batch_size=[4])
     stored = prepare_for_replay(data, 6, reward_scale=0.1)
     assert torch.allclose(stored["next", "reward"], torch.full((4, 1), -0.1))
     assert torch.equal(data["next", "reward"], -torch.ones(4, 1))  # logged returns keep the paper's reward
