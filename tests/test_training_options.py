@@ -111,6 +111,32 @@ def test_correlated_exploration_redraws_the_noise_at_episode_starts():
     assert (kept[1] - first[1]).abs().max() > 0.15  # env 1 was reset: fresh noise
 
 
+def test_state_dependent_exploration_is_an_affine_law_of_the_observation_per_episode():
+    torch.manual_seed(2)
+    actor, _ = make_sac_agent(3, Bounded(-1.0, 1.0, shape=(6,)), init_scale=1.0)
+    policy = CorrelatedExploration(actor, rho=0.999999, state_dependent=True)
+    obs = torch.randn(40, 3)
+    pre = []  # pre-tanh noise of one episode, with loc ~ 0 and scale ~ 1 (the initial actor)
+    for t in range(40):
+        td = TensorDict({"observation": obs[t], "step_count": torch.tensor([t])}, [])
+        pre.append(torch.atanh(policy(td)["action"].clamp(-1 + 1e-6, 1 - 1e-6)))
+    features = torch.cat([obs, torch.ones(40, 1)], -1)  # [T, 4]
+    target = torch.stack(pre) * features.norm(dim=-1, keepdim=True)  # [T, 6] = features @ W^T
+    w = torch.linalg.lstsq(features, target).solution  # [4, 6]
+    assert (features @ w - target).abs().max() < 0.05  # one affine law over the whole episode
+    assert w.abs().mean() > 0.3  # ... with N(0, 1) weights, not a vanishing one
+    # marginal: for a given state the noise is N(0, I), as for SAC's own sample
+    many = []
+    for _ in range(3000):
+        td = TensorDict({"observation": torch.randn(3), "step_count": torch.tensor([0])}, [])
+        many.append(torch.atanh(policy(td)["action"].clamp(-1 + 1e-6, 1 - 1e-6)))
+    many = torch.stack(many)
+    assert many.std(0).sub(1.0).abs().max() < 0.1 and many.mean(0).abs().max() < 0.1
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        td = TensorDict({"observation": obs[0], "step_count": torch.tensor([5])}, [])
+        torch.testing.assert_close(policy(td.clone())["action"], actor(td.clone())["action"])
+
+
 def test_critic_layer_norm_adds_one_layer_norm_per_hidden_layer():
     _, plain = make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)))
     _, normed = make_sac_agent(8, Bounded(-1.0, 1.0, shape=(6,)), critic_layer_norm=True)
@@ -226,6 +252,7 @@ def test_extra_observation_poses_are_appended_and_normalised_around_the_goal():
     [
         ("agent.n_steps=0", "agent.n_steps"),
         ("agent.noise_correlation=1.0", "agent.noise_correlation"),
+        ("agent.state_dependent_noise=maybe", "agent.state_dependent_noise"),
         ("agent.actor_ema=-0.1", "agent.actor_ema"),
         ("agent.gated_only=3", "agent.gated_only"),
         ("agent.critic_layer_norm=maybe", "agent.critic_layer_norm"),

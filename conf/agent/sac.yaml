@@ -20,6 +20,7 @@ critic_layer_norm: false    # LayerNorm after each hidden layer of the Q network
 gated_only: false           # store only transitions where the gate lets the residual act (beta > 0)
 n_steps: 1                  # n-step TD targets (TorchRL MultiStep over each collected batch); 1 = the paper's TD(0)
 noise_correlation: 0.0      # AR(1) correlation of the collector's exploration noise (0 = SAC's white noise)
+state_dependent_noise: false  # the AR(1) noise drives an affine map of the observation (gSDE, Raffin et al. 2021)
 actor_ema: 0.0              # > 0: evaluate (and deploy) a Polyak average of the actor's weights with this factor
 critic: mlp                 # mlp (the paper's) | dueling: Q = V(s) + A(s, a) - A(s, 0)
 actor_eps: 1.0e-8           # Adam epsilon of the actor (torch's default); larger: small gradients give small steps

@@ -214,6 +214,7 @@ def validate_config(cfg: DictConfig | Mapping) -> dict:
     _int(cfg, "agent.n_steps", 1)
     _num(cfg, "agent.actor_ema", 0.0, 1.0, strict_high=True)
     _num(cfg, "agent.noise_correlation", 0.0, 1.0, strict_high=True)
+    _bool(cfg, "agent.state_dependent_noise")
     if _get(cfg, "agent.target_entropy") != "auto":
         _num(cfg, "agent.target_entropy")
 

@@ -12,6 +12,17 @@ need"; here the simplest case, an AR(1) process with unit marginal variance):
 
 so each action is still a sample of :math:`\pi(\cdot | s_t)`; only successive samples are dependent.
 ``rho = 0`` is SAC's white noise. The loss (actor, critics, entropy) is unchanged.
+
+With ``state_dependent=True`` the AR(1) process runs on a matrix instead (generalized state-dependent
+exploration, Raffin et al. 2021, here on the observation itself):
+
+.. math::
+    W_t = \rho\, W_{t-1} + \sqrt{1 - \rho^2}\, N_t, \quad N_t \sim \mathcal N(0, I_{A \times F}), \qquad
+    \epsilon_t = W_t\, \phi(s_t) / \lVert \phi(s_t) \rVert, \quad \phi(s) = [s, 1],
+
+so that, with ``rho`` near 1, an episode explores one affine feedback law of the observation (the kind of
+law the task needs, docs/training-notes.md Sec. 1) rather than one open-loop noise sequence. Each
+``epsilon_t`` is still ``N(0, I)`` for a given state, so each action remains a sample of the policy.
 """
 
 from __future__ import annotations
@@ -35,16 +46,25 @@ class CorrelatedExploration(TensorDictModuleBase):
         rho: correlation of successive noise draws, in ``[0, 1)``.
         reset_key: an integer observation that is 0 at the first step of an episode (``step_count``); the
             noise of those rows is drawn afresh.
+        state_dependent: the AR(1) process drives a matrix ``W [*B, A, F]`` applied to the normalised
+            ``[observation, 1]`` (see the module docstring) instead of the noise itself.
 
     Under ``ExplorationType.DETERMINISTIC`` (evaluation) it is the actor itself.
     The noise state ``[*B, A]`` of the envs being collected is kept between calls (one collector).
     """
 
-    def __init__(self, actor: ProbabilisticActor, rho: float, reset_key: str = "step_count"):
+    def __init__(
+        self,
+        actor: ProbabilisticActor,
+        rho: float,
+        reset_key: str = "step_count",
+        state_dependent: bool = False,
+    ):
         super().__init__()
         if not 0.0 <= float(rho) < 1.0:
             raise ValueError(f"rho: expected a correlation in [0, 1), got {rho!r}")
         self.actor, self.rho, self.reset_key = actor, float(rho), reset_key
+        self.state_dependent = bool(state_dependent)
         self.in_keys = [*actor.in_keys, reset_key]
         self.out_keys = list(actor.out_keys)
         self._noise: torch.Tensor | None = None
@@ -53,19 +73,31 @@ class CorrelatedExploration(TensorDictModuleBase):
         self._low, self._high = kwargs.get("low", -1.0), kwargs.get("high", 1.0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.rho == 0.0 or exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE):
+        if exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE):
+            return self.actor(tensordict)
+        if self.rho == 0.0 and not self.state_dependent:
             return self.actor(tensordict)
         tensordict = self.actor.module[0](tensordict)  # writes loc, scale [*B, A]
         loc, scale = tensordict.get("loc"), tensordict.get("scale")
-        fresh = torch.randn_like(loc)  # [*B, A]
+        if self.state_dependent:
+            obs = tensordict.get(self.actor.in_keys[0]).reshape(*loc.shape[:-1], -1)  # [*B, D]
+            features = torch.cat([obs, torch.ones_like(obs[..., :1])], -1)  # [*B, F], F = D + 1
+            features = features / features.norm(dim=-1, keepdim=True)
+            shape = (*loc.shape, features.shape[-1])  # [*B, A, F]
+        else:
+            shape = loc.shape  # [*B, A]
+        fresh = torch.randn(shape, dtype=loc.dtype, device=loc.device)
         noise = self._noise
-        if noise is None or noise.shape != loc.shape:
+        if noise is None or noise.shape != shape:
             noise = fresh
         else:
             first = tensordict.get(self.reset_key).reshape(*loc.shape[:-1], -1)[..., :1] == 0  # [*B, 1]
+            if self.state_dependent:
+                first = first.unsqueeze(-1)  # [*B, 1, 1]
             noise = torch.where(first, fresh, self.rho * noise + math.sqrt(1.0 - self.rho**2) * fresh)
         self._noise = noise
-        unit = torch.tanh(loc + scale * noise)  # [*B, A] in (-1, 1)
+        eps = (noise @ features.unsqueeze(-1)).squeeze(-1) if self.state_dependent else noise  # [*B, A]
+        unit = torch.tanh(loc + scale * eps)  # [*B, A] in (-1, 1)
         low, high = self._low, self._high
         action = low + (high - low) * (unit + 1.0) / 2.0
         return tensordict.set("action", action.detach())

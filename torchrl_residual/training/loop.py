@@ -273,8 +273,12 @@ def train(cfg: DictConfig | dict, run_dir: str | Path) -> dict[str, Any]:
     # ---- loop: collect, extend, update, log, evaluate, checkpoint
     if remaining > 0:
         behaviour = agent.actor
-        if cfg["agent"]["noise_correlation"] > 0:
-            behaviour = CorrelatedExploration(agent.actor, cfg["agent"]["noise_correlation"])
+        if cfg["agent"]["noise_correlation"] > 0 or cfg["agent"]["state_dependent_noise"]:
+            behaviour = CorrelatedExploration(
+                agent.actor,
+                cfg["agent"]["noise_correlation"],
+                state_dependent=cfg["agent"]["state_dependent_noise"],
+            )
         behaviour = HeldResidual(behaviour, hold)
         collector = Collector(
             env,
