@@ -50,7 +50,8 @@ class CorrelatedExploration(TensorDictModuleBase):
             ``[observation, 1]`` (see the module docstring) instead of the noise itself.
 
     Under ``ExplorationType.DETERMINISTIC`` (evaluation) it is the actor itself.
-    The noise state ``[*B, A]`` of the envs being collected is kept between calls (one collector).
+    The noise state (``[*B, A]``, or ``W [*B, A, F]``) of the envs being collected is kept between calls
+    (one collector).
     """
 
     def __init__(
@@ -73,9 +74,8 @@ class CorrelatedExploration(TensorDictModuleBase):
         self._low, self._high = kwargs.get("low", -1.0), kwargs.get("high", 1.0)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE):
-            return self.actor(tensordict)
-        if self.rho == 0.0 and not self.state_dependent:
+        white = self.rho == 0.0 and not self.state_dependent  # SAC's own sample
+        if white or exploration_type() in (ExplorationType.DETERMINISTIC, ExplorationType.MODE):
             return self.actor(tensordict)
         tensordict = self.actor.module[0](tensordict)  # writes loc, scale [*B, A]
         loc, scale = tensordict.get("loc"), tensordict.get("scale")
