@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from torchrl_residual import geometry
-from torchrl_residual.promp.promp import _as_phase
+from torchrl_residual.promp.basis import as_phase
 
 __all__ = ["OrientationMean", "interest_to_end_effector", "resample_quaternions"]
 
@@ -133,7 +133,7 @@ class OrientationMean:
 
     def orientation(self, z: torch.Tensor | float) -> torch.Tensor:
         """Average orientation at phases ``z`` (any shape, in [0, 1]): slerp on grid, ``[*z.shape, 4]``."""
-        z = _as_phase(z, dtype=self._grid.dtype, device=self._grid.device).to(self._grid.dtype)
+        z = as_phase(z, dtype=self._grid.dtype, device=self._grid.device).to(self._grid.dtype)
         return _slerp_on_grid(self._grid, z)
 
     def state_dict(self) -> dict[str, Any]:

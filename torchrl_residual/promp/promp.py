@@ -1,132 +1,31 @@
-"""Probabilistic Movement Primitive over a Euclidean trajectory (paper Sec. III-B), batched in torch.
+r"""Probabilistic Movement Primitive over a Euclidean trajectory (paper Sec. III-B), batched in torch.
 
-A point of the trajectory at phase ``z in [0, 1]`` is ``y_z = Φ_z^T ω`` with ``Φ_z = I_d ⊗ φ_z`` and the
-weights ``ω ~ N(μ_ω, Σ_ω)``. Weights are stored **dimension-major**: ``ω = [ω_0 (N), ω_1 (N), ...]``, so
-``ω.view(*B, D, N)[..., d, :]`` are the weights of dimension ``d``.
-
-Basis (:func:`normalized_gaussian_basis`): ``N`` Gaussians with centres equally spaced over
-``[-m Δ0, 1 + m Δ0]`` (``Δ0 = 1/(N-1)``, ``m = BASIS_MARGIN``; slightly beyond [0, 1] like MP_PyTorch's
-outside bases and movement_primitives), width ``σ = Δc / sqrt(BASIS_BANDWIDTH)`` from the centre spacing
-``Δc``, normalised to sum to one at every phase (computed as a softmax, so it never divides by zero).
-
-Learning (:meth:`ProMP.fit`): per demonstration ridge regression of the weights
-``ω_i = (Φ^T Φ + λ H_i I)^{-1} Φ^T Y_i`` (``λ = ridge``, 1e-6 by default: it only tames directions the
-data leaves unconstrained), then a Gaussian over all ``D N`` weights with the full covariance across
-dimensions. With 5 demonstrations and 30 weights the sample covariance has rank 4, so it is shrunk
-(Schäfer & Strimmer's target "D"): the correlation matrix is shrunk towards the identity,
-``Σ_ij = (1 - ρ) S_ij`` for ``i != j`` and ``Σ_ii = S_ii``, with ``ρ = κ / (n + κ)`` (``κ = shrinkage``
-pseudo-demonstrations, 0.5 by default: ``ρ ≈ 0.09`` for 5 demonstrations, ``→ 0`` for many). This keeps
-the per-weight variances, hence the per-phase marginal variances the variance gate reads (paper Eq. (3)),
-close to the demonstrations' own, while making ``Σ`` positive definite. ``shrinkage_target="identity"``
-is the classic Ledoit-Wolf target ``ν I`` (``ν = tr(S) / DN``); it inflates the small variances near the
-goal and is kept only for comparison. The observation noise ``σ_d^2`` (one per dimension) is the ridge
-residual variance, used by :meth:`ProMP.log_likelihood`; it is not part of :meth:`ProMP.std`, which is the
-paper's ``Φ_z^T Σ_ω Φ_z``.
-
-Conditioning (:meth:`ProMP.condition`) is the paper's Kalman-gain form (Sec. III-B) and returns a new
+A point of the trajectory at phase ``z in [0, 1]`` is ``y_z = Φ_z^T ω`` with ``Φ_z = I_D ⊗ φ_z``
+(:mod:`torchrl_residual.promp.basis`) and the weights ``ω ~ N(μ_ω, Σ_ω)``. Weights are stored
+**dimension-major**: ``ω = [ω_0 (N), ω_1 (N), ...]``, so ``ω.view(*B, D, N)[..., d, :]`` are the weights
+of dimension ``d``. The distribution is learned by :meth:`ProMP.fit` (:mod:`torchrl_residual.promp.fitting`)
+and conditioned by :meth:`ProMP.condition` (:mod:`torchrl_residual.promp.conditioning`), which returns a new
 ProMP; a batch of observations gives a batch of ProMPs in one call.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from typing import Any
 
 import torch
 
-__all__ = ["ProMP", "normalized_gaussian_basis", "BASIS_MARGIN", "BASIS_BANDWIDTH"]
+from torchrl_residual.promp.basis import as_phase, check_num_basis, normalized_gaussian_basis
+from torchrl_residual.promp.conditioning import check_observation, condition_gaussian
+from torchrl_residual.promp.fitting import (
+    check_fit_arguments,
+    check_trajectories,
+    fit_gaussian,
+    ridge_weights,
+)
+from torchrl_residual.promp.likelihood import cov_factor, leave_one_out_scores, trajectory_log_likelihood
 
-BASIS_MARGIN = 0.5
-"""Basis centres extend this many [0, 1]-spacings ``1/(N-1)`` beyond each end of the phase range."""
-BASIS_BANDWIDTH = 3.0
-"""Gaussian width ``σ = Δc / sqrt(BASIS_BANDWIDTH)`` with ``Δc`` the centre spacing."""
-
-
-def _basis_centres_and_width(num_basis: int, dtype: torch.dtype, device: Any) -> tuple[torch.Tensor, float]:
-    step0 = 1.0 / (num_basis - 1)
-    lo, hi = -BASIS_MARGIN * step0, 1.0 + BASIS_MARGIN * step0
-    centres = torch.linspace(lo, hi, num_basis, dtype=dtype, device=device)  # [N]
-    width = (hi - lo) / (num_basis - 1) / math.sqrt(BASIS_BANDWIDTH)
-    return centres, width
-
-
-def _check_num_basis(num_basis: Any) -> int:
-    if isinstance(num_basis, bool) or not isinstance(num_basis, int) or num_basis < 2:
-        raise ValueError(f"num_basis: expected an integer >= 2, got {num_basis!r}")
-    return num_basis
-
-
-def _as_phase(
-    z: Any, name: str = "z", dtype: torch.dtype = torch.float64, device: Any = None
-) -> torch.Tensor:
-    """Phase tensor in [0, 1] (any shape), or ``ValueError`` naming ``name``."""
-    if isinstance(z, torch.Tensor):
-        if not (z.is_floating_point() or z.dtype in (torch.int64, torch.int32)):
-            raise ValueError(f"{name}: expected a real tensor of phases, got dtype {z.dtype}")
-        z = z.to(dtype=dtype if not z.is_floating_point() else z.dtype, device=device or z.device)
-    else:
-        try:
-            z = torch.as_tensor(z, dtype=dtype, device=device)
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise ValueError(f"{name}: expected phases in [0, 1], got {z!r}") from err
-    if z.numel():
-        if not torch.isfinite(z).all():
-            raise ValueError(f"{name}: phase contains NaN or Inf")
-        lo, hi = z.min().item(), z.max().item()
-        if lo < 0.0 or hi > 1.0:
-            raise ValueError(f"{name}: phase must lie in [0, 1], got values in [{lo:.6g}, {hi:.6g}]")
-    return z
-
-
-def normalized_gaussian_basis(z: torch.Tensor, num_basis: int) -> torch.Tensor:
-    """Normalised Gaussian basis ``φ(z)``, ``[*z.shape, N]``, rows summing to one (see module docstring).
-
-    Args:
-        z: phases in [0, 1], any shape (a ``[T]`` grid, or ``[*B, 1]`` one phase per env).
-        num_basis: ``N >= 2``.
-    """
-    num_basis = _check_num_basis(num_basis)
-    z = _as_phase(z)
-    centres, width = _basis_centres_and_width(num_basis, z.dtype, z.device)
-    logits = -0.5 * ((z.unsqueeze(-1) - centres) / width) ** 2  # [*z, N]
-    return torch.softmax(logits, dim=-1)
-
-
-def _check_trajectories(trajectories: Any, min_count: int = 2) -> list[torch.Tensor]:
-    """List of ``[H_i, D]`` float tensors (common dtype, float64 for non-float input), validated."""
-    if isinstance(trajectories, torch.Tensor):
-        if trajectories.ndim != 3:
-            raise ValueError(
-                f"trajectories: a tensor must be [num_demos, H, D], got shape {tuple(trajectories.shape)}"
-            )
-        trajectories = list(trajectories.unbind(0))
-    if not isinstance(trajectories, Sequence) or isinstance(trajectories, str):
-        raise ValueError(
-            f"trajectories: expected a list of [H_i, D] tensors, got {type(trajectories).__name__}"
-        )
-    if len(trajectories) < min_count:
-        raise ValueError(f"trajectories: need at least {min_count} trajectories, got {len(trajectories)}")
-    out = []
-    for i, traj in enumerate(trajectories):
-        traj = torch.as_tensor(traj)
-        if traj.ndim != 2 or traj.shape[0] < 2 or traj.shape[1] < 1:
-            raise ValueError(f"trajectories[{i}]: expected shape [H, D] with H >= 2, got {tuple(traj.shape)}")
-        if not traj.is_floating_point():
-            traj = traj.to(torch.float64)
-        if not torch.isfinite(traj).all():
-            raise ValueError(f"trajectories[{i}]: contains NaN or Inf")
-        out.append(traj)
-    dim = out[0].shape[1]
-    for i, traj in enumerate(out):
-        if traj.shape[1] != dim:
-            raise ValueError(
-                f"trajectories[{i}]: dimension {traj.shape[1]} differs from trajectories[0]'s {dim}"
-            )
-    dtype = out[0].dtype
-    for traj in out[1:]:
-        dtype = torch.promote_types(dtype, traj.dtype)
-    return [traj.to(dtype) for traj in out]
+__all__ = ["ProMP"]
 
 
 class ProMP:
@@ -163,7 +62,7 @@ class ProMP:
         num_basis: int,
         noise_var: torch.Tensor | None = None,
     ) -> None:
-        num_basis = _check_num_basis(num_basis)
+        num_basis = check_num_basis(num_basis)
         weight_mean = torch.as_tensor(weight_mean)
         weight_cov = torch.as_tensor(weight_cov)
         if not weight_mean.is_floating_point():
@@ -184,8 +83,7 @@ class ProMP:
         except RuntimeError as err:
             raise ValueError(
                 f"weight_cov: batch shape {tuple(weight_cov.shape[:-2])} does not broadcast with "
-                f"weight_mean's "
-                f"{tuple(weight_mean.shape[:-1])}"
+                f"weight_mean's {tuple(weight_mean.shape[:-1])}"
             ) from err
         for name, t in (("weight_mean", weight_mean), ("weight_cov", weight_cov)):
             if not torch.isfinite(t).all():
@@ -248,19 +146,17 @@ class ProMP:
         return self._noise_var
 
     def __repr__(self) -> str:
-        return (
-            f"ProMP(dim={self.dim}, num_basis={self.num_basis}, batch_shape={tuple(self.batch_shape)}, "
-            f"dtype={self.dtype})"
-        )
+        shape = tuple(self.batch_shape)
+        return f"ProMP(dim={self.dim}, num_basis={self.num_basis}, batch_shape={shape}, dtype={self.dtype})"
 
     # ------------------------------------------------------------------ trajectory distribution
     def basis(self, z: torch.Tensor | float) -> torch.Tensor:
         """Basis values ``φ(z)``, ``[*z.shape, N]``: ``[T] -> [T, N]``, ``[*B, 1] -> [*B, 1, N]``."""
-        return normalized_gaussian_basis(_as_phase(z, dtype=self.dtype, device=self.device), self._num_basis)
+        return normalized_gaussian_basis(as_phase(z, dtype=self.dtype, device=self.device), self._num_basis)
 
     def _phase_basis(self, z: Any) -> tuple[torch.Tensor, torch.Size]:
         """``φ [*Bz, T, N]`` for phases ``[T]`` or ``[*Bz, T]`` and the output batch shape."""
-        z = _as_phase(z, dtype=self.dtype, device=self.device)
+        z = as_phase(z, dtype=self.dtype, device=self.device)
         if z.ndim == 0:
             z = z.reshape(1)
         z = z.to(self.dtype)
@@ -310,11 +206,6 @@ class ProMP:
         """Per-phase marginal standard deviation ``σ_i(z)`` of paper Eq. (3), ``[*B, T, D]``."""
         return self.var(z).sqrt()
 
-    def _cov_factor(self) -> torch.Tensor:
-        """``L [*Bc, DN, DN]`` with ``L L^T = Σ_ω`` (symmetric eigen-factor; works for singular ``Σ``)."""
-        evals, evecs = torch.linalg.eigh(self._cov)  # [*Bc, DN], [*Bc, DN, DN]
-        return evecs * evals.clamp_min(0.0).sqrt().unsqueeze(-2)
-
     def sample_weights(self, num_samples: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Draw weights ``ω ~ N(μ_ω, Σ_ω)``, ``[num_samples, *B, D*N]``."""
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
@@ -323,7 +214,7 @@ class ProMP:
         eps = torch.randn(
             num_samples, *self._batch_shape, dn, dtype=self.dtype, device=self.device, generator=generator
         )  # [S, *B, DN]
-        return self._mean + torch.einsum("...ij,...j->...i", self._cov_factor(), eps)
+        return self._mean + torch.einsum("...ij,...j->...i", cov_factor(self._cov), eps)
 
     def sample_trajectories(
         self,
@@ -336,7 +227,7 @@ class ProMP:
 
         With ``noise=True`` the observation noise ``N(0, σ_d^2)`` is added to every sample.
         """
-        z = _as_phase(z, dtype=self.dtype, device=self.device).reshape(-1)
+        z = as_phase(z, dtype=self.dtype, device=self.device).reshape(-1)
         phi = normalized_gaussian_basis(z.to(self.dtype), self._num_basis)  # [T, N]
         w = self._blocks(self.sample_weights(num_samples, generator))  # [S, *B, D, N]
         traj = torch.einsum("tn,...dn->...td", phi, w)  # [S, *B, T, D]
@@ -352,7 +243,11 @@ class ProMP:
 
         The trajectory is read at phases ``linspace(0, 1, H)``; its density is
         ``N(vec(Y); Φ μ_ω, Φ Σ_ω Φ^T + diag(σ_d^2) ⊗ I_H)`` (the fitted observation noise keeps it proper),
-        evaluated with the Woodbury identity in ``D N`` dimensions instead of ``D H``.
+        evaluated with the Woodbury identity in ``D N`` dimensions instead of ``D H``
+        (:mod:`torchrl_residual.promp.likelihood`).
+
+        Raises:
+            ValueError: no ``noise_var``, ``traj`` not ``[*B, H, D]`` with ``H >= 2``, or not finite.
         """
         if self._noise_var is None:
             raise ValueError(
@@ -363,24 +258,8 @@ class ProMP:
             raise ValueError(f"traj: expected shape [H, {self.dim}] with H >= 2, got {tuple(traj.shape)}")
         if not torch.isfinite(traj).all():
             raise ValueError("traj: contains NaN or Inf")
-        traj = traj.to(dtype=self.dtype, device=self.device)
-        h, d = traj.shape[-2], self.dim
-        z = torch.linspace(0.0, 1.0, h, dtype=self.dtype, device=self.device)
-        phi = normalized_gaussian_basis(z, self._num_basis)  # [H, N]
-        resid = traj - torch.einsum("tn,...dn->...td", phi, self._blocks(self._mean))  # [*B, H, D]
-        inv_noise = 1.0 / self._noise_var  # [D]
-        u = torch.einsum("tn,...td->...dn", phi, resid * inv_noise).flatten(-2)  # [*B, DN]  Φ^T R^-1 r
-        lfac = self._cov_factor()  # [*Bc, DN, DN]
-        gram = phi.mT @ phi  # [N, N]
-        gl = torch.einsum("d,nm,...dmk->...dnk", inv_noise, gram, lfac.unflatten(-2, (d, self._num_basis)))
-        inner = lfac.mT @ gl.flatten(-3, -2)  # [*Bc, DN, DN]  L^T Φ^T R^-1 Φ L
-        inner = 0.5 * (inner + inner.mT) + torch.eye(inner.shape[-1], dtype=self.dtype, device=self.device)
-        chol = torch.linalg.cholesky(inner)  # [*Bc, DN, DN]
-        v = torch.einsum("...ji,...j->...i", lfac, u)  # [*B, DN]  L^T u
-        w = torch.linalg.solve_triangular(chol, v.unsqueeze(-1), upper=False).squeeze(-1)  # [*B, DN]
-        quad = (resid**2 * inv_noise).sum((-2, -1)) - (w**2).sum(-1)  # [*B]
-        logdet = h * self._noise_var.log().sum() + 2.0 * chol.diagonal(dim1=-2, dim2=-1).log().sum(-1)
-        return -0.5 * (quad + logdet + d * h * math.log(2.0 * math.pi))
+        traj = traj.to(dtype=self.dtype, device=self.device)  # [*B, H, D]
+        return trajectory_log_likelihood(traj, self._mean, self._cov, self._noise_var)
 
     # ------------------------------------------------------------------ conditioning
     def condition(self, z0: float | torch.Tensor, y: torch.Tensor, cov_y: torch.Tensor | float) -> ProMP:
@@ -390,8 +269,8 @@ class ProMP:
             K = Σ_ω Φ_{z0} (Σ_y + Φ_{z0}^T Σ_ω Φ_{z0})^{-1},\quad
             \bar μ_ω = μ_ω + K (y - Φ_{z0}^T μ_ω),\quad \bar Σ_ω = Σ_ω - K Φ_{z0}^T Σ_ω
 
-        with ``Φ_{z0} = I_d ⊗ φ_{z0}``. The nominal trajectory of the paper (Sec. III-D) is
-        ``condition(0.0, start, small_cov).mean(z)``.
+        with ``Φ_{z0} = I_D ⊗ φ_{z0}`` (:mod:`torchrl_residual.promp.conditioning`). The nominal trajectory
+        of the paper (Sec. III-D) is ``condition(0.0, start, small_cov).mean(z)``.
 
         Args:
             z0: conditioning phase, a number in [0, 1].
@@ -406,49 +285,32 @@ class ProMP:
         Raises:
             ValueError: ``z0`` not a number in [0, 1], ``y`` not ``[*B, D]`` or not finite, ``cov_y`` of the
                 wrong shape, not symmetric or not positive definite.
+
+        Examples:
+            >>> z = torch.linspace(0, 1, 50, dtype=torch.float64)
+            >>> demos = [torch.stack([z + 0.1 * k, (1 - z) * (1 + 0.1 * k)], -1) for k in range(4)]  # [H, 2]
+            >>> promp = ProMP.fit(demos, num_basis=6)
+            >>> starts = torch.tensor([[0.05, 1.05], [0.25, 1.25]], dtype=torch.float64)  # [B=2, D]
+            >>> conditioned = promp.condition(0.0, starts, 1e-8)  # Σ_y = 1e-8 I
+            >>> conditioned.batch_shape, conditioned.mean(0.0)[:, 0].round(decimals=4)  # passes through y
+            (torch.Size([2]), tensor([[0.0500, 1.0500],
+                    [0.2500, 1.2500]], dtype=torch.float64))
         """
-        d, n = self.dim, self._num_basis
-        z0 = _as_phase(z0, "z0", dtype=self.dtype, device=self.device)
+        z0 = as_phase(z0, "z0", dtype=self.dtype, device=self.device)
         if z0.numel() != 1:
             raise ValueError(f"z0: expected a single phase, got shape {tuple(z0.shape)}")
-        y = torch.as_tensor(y)
-        if y.ndim < 1 or y.shape[-1] != d:
-            raise ValueError(f"y: expected shape [*B, {d}], got {tuple(y.shape)}")
-        if not torch.isfinite(y).all():
-            raise ValueError("y: contains NaN or Inf")
-        y = y.to(dtype=self.dtype, device=self.device)
-        cov_y = torch.as_tensor(cov_y, dtype=self.dtype, device=self.device)
-        if cov_y.ndim == 0:
-            cov_y = cov_y * torch.eye(d, dtype=self.dtype, device=self.device)
-        if cov_y.ndim < 2 or cov_y.shape[-2:] != (d, d):
-            raise ValueError(f"cov_y: expected shape [{d}, {d}] or [*B, {d}, {d}], got {tuple(cov_y.shape)}")
-        if not torch.isfinite(cov_y).all():
-            raise ValueError("cov_y: contains NaN or Inf")
-        if (cov_y - cov_y.mT).abs().max().item() > 1e-8 * cov_y.abs().max().clamp_min(1e-300).item():
-            raise ValueError("cov_y: not symmetric")
-        if (torch.linalg.cholesky_ex(cov_y).info != 0).any():
-            raise ValueError("cov_y: not positive definite")
+        y, cov_y = check_observation(y, cov_y, self.dim, self.dtype, self.device)
         try:
             batch = torch.broadcast_shapes(self._batch_shape, y.shape[:-1], cov_y.shape[:-2])
         except RuntimeError as err:
             raise ValueError(
                 f"y: batch dims {tuple(y.shape[:-1])} (cov_y: {tuple(cov_y.shape[:-2])}) do not broadcast "
-                "with "
-                f"batch_shape {tuple(self._batch_shape)}"
+                f"with batch_shape {tuple(self._batch_shape)}"
             ) from err
-
-        phi0 = normalized_gaussian_basis(z0.reshape(()), n)  # [N]
-        sigma_phi = torch.einsum("...ien,n->...ie", self._cov.unflatten(-1, (d, n)), phi0)  # [*Bc, DN, D]
-        phi_sigma_phi = torch.einsum("...dne,n->...de", sigma_phi.unflatten(-2, (d, n)), phi0)  # [*Bc, D, D]
-        innov_cov = cov_y + 0.5 * (phi_sigma_phi + phi_sigma_phi.mT)  # [*Bs, D, D]
-        chol = torch.linalg.cholesky(innov_cov)  # [*Bs, D, D]
-        gain_t = torch.cholesky_solve(sigma_phi.mT, chol)  # [*Bs, D, DN]  K^T
-        innov = y - self._blocks(self._mean) @ phi0  # [*B, D]
-        mean = self._mean + torch.einsum("...de,...d->...e", gain_t, innov)  # [*B, DN]
-        cov = self._cov - sigma_phi @ gain_t  # [*Bs, DN, DN]
-        cov = 0.5 * (cov + cov.mT)
-        out = ProMP.__new__(ProMP)
-        out._mean, out._cov, out._num_basis, out._noise_var = mean, cov, n, self._noise_var
+        phi0 = normalized_gaussian_basis(z0.reshape(()), self._num_basis)  # [N]
+        mean, cov = condition_gaussian(self._mean, self._cov, phi0, y, cov_y)  # [*B, DN], [*Bs, DN, DN]
+        out = ProMP.__new__(ProMP)  # already validated: skip the constructor's checks
+        out._mean, out._cov, out._num_basis, out._noise_var = mean, cov, self._num_basis, self._noise_var
         out._batch_shape = torch.Size(batch)
         return out
 
@@ -457,10 +319,10 @@ class ProMP:
     def fit_weights(traj: torch.Tensor, num_basis: int, ridge: float = 1e-6) -> torch.Tensor:
         """Ridge-regression weights of one trajectory ``[H, D]`` at phases ``linspace(0, 1, H)``, ``[D*N]``.
 
-        ``ω = (Φ^T Φ + ridge · H · I)^{-1} Φ^T Y`` (dimension-major).
+        ``ω = (Φ^T Φ + ridge · H · I)^{-1} Φ^T Y`` (dimension-major, :mod:`torchrl_residual.promp.fitting`).
         """
-        (traj,) = _check_trajectories([traj], min_count=1)
-        return _ridge_weights(traj, _check_num_basis(num_basis), ridge)[0].mT.reshape(-1)
+        (traj,) = check_trajectories([traj], min_count=1)
+        return ridge_weights(traj, check_num_basis(num_basis), ridge)[0].mT.reshape(-1)
 
     @classmethod
     def fit(
@@ -472,7 +334,11 @@ class ProMP:
         shrinkage: float = 0.5,
         shrinkage_target: str = "diagonal",
     ) -> ProMP:
-        """Learn the weight distribution from demonstrations (see the module docstring for the estimator).
+        """Learn the weight distribution from demonstrations (:mod:`torchrl_residual.promp.fitting`).
+
+        Per demonstration ridge regression ``ω_i = (Φ^T Φ + λ H_i I)^{-1} Φ^T Y_i``, then a Gaussian over all
+        ``D N`` weights whose sample covariance is shrunk towards its diagonal; the observation noise is the
+        ridge residual variance.
 
         Args:
             trajectories: list of ``[H_i, D]`` tensors (lengths may differ) or a ``[num_demos, H, D]`` tensor;
@@ -487,43 +353,20 @@ class ProMP:
         Raises:
             ValueError: fewer than 2 trajectories, wrong shapes, NaN/Inf, a trajectory not longer than
                 ``num_basis``, a negative ``ridge``/``shrinkage`` or an unknown ``shrinkage_target``.
+
+        Examples:
+            >>> from torchrl_residual.demos import DEFAULT_DEMOS, load_demonstrations
+            >>> demos = load_demonstrations(DEFAULT_DEMOS)
+            >>> promp = ProMP.fit([d.position for d in demos], num_basis=10)
+            >>> promp
+            ProMP(dim=3, num_basis=10, batch_shape=(), dtype=torch.float64)
+            >>> promp.weight_cov.shape, promp.noise_var.shape
+            (torch.Size([30, 30]), torch.Size([3]))
         """
-        num_basis = _check_num_basis(num_basis)
-        trajs = _check_trajectories(trajectories)
-        if not (isinstance(ridge, (int, float)) and math.isfinite(ridge) and ridge >= 0):
-            raise ValueError(f"ridge: expected a finite number >= 0, got {ridge!r}")
-        if not (isinstance(shrinkage, (int, float)) and math.isfinite(shrinkage) and shrinkage >= 0):
-            raise ValueError(f"shrinkage: expected a finite number >= 0, got {shrinkage!r}")
-        if shrinkage_target not in ("diagonal", "identity"):
-            raise ValueError(f"shrinkage_target: expected 'diagonal' or 'identity', got {shrinkage_target!r}")
-        for i, traj in enumerate(trajs):
-            if traj.shape[0] <= num_basis:
-                raise ValueError(
-                    f"trajectories[{i}]: has {traj.shape[0]} samples, needs more than num_basis={num_basis}"
-                )
-        num, dim = len(trajs), trajs[0].shape[1]
-        weights, sq_resid, dof = [], torch.zeros(dim, dtype=trajs[0].dtype), 0
-        for traj in trajs:  # fit time only: one small ridge solve per demonstration
-            w, resid = _ridge_weights(traj, num_basis, ridge)  # [N, D], [H, D]
-            weights.append(w.mT.reshape(-1))  # [DN] dimension-major
-            sq_resid = sq_resid + (resid**2).sum(0)
-            dof += traj.shape[0] - num_basis
-        weights = torch.stack(weights)  # [n, DN]
-        mean = weights.mean(0)  # [DN]
-        centred = weights - mean
-        sample_cov = centred.mT @ centred / (num - 1)  # [DN, DN]
-        diag = sample_cov.diagonal()
-        floor = 1e-6 * diag.mean().item() if diag.mean().item() > 0 else torch.finfo(diag.dtype).eps
-        rho = shrinkage / (num + shrinkage)
-        if shrinkage_target == "diagonal":
-            cov = (1.0 - rho) * sample_cov
-            cov.diagonal().copy_(diag.clamp_min(floor))
-        else:
-            nu = max(diag.mean().item(), floor)
-            cov = (1.0 - rho) * sample_cov + rho * nu * torch.eye(mean.shape[0], dtype=mean.dtype)
-        noise_var = sq_resid / dof  # [D]
-        data_var = torch.cat(trajs).var(0)  # [D]
-        noise_var = torch.maximum(noise_var, 1e-12 * data_var + torch.finfo(noise_var.dtype).tiny)
+        num_basis = check_num_basis(num_basis)
+        trajs = check_trajectories(trajectories)
+        check_fit_arguments(trajs, num_basis, ridge, shrinkage, shrinkage_target)
+        mean, cov, noise_var = fit_gaussian(trajs, num_basis, ridge, shrinkage, shrinkage_target)
         return cls(mean, cov, num_basis, noise_var)
 
     @classmethod
@@ -544,17 +387,10 @@ class ProMP:
         Raises:
             ValueError: fewer than 3 trajectories, empty candidates or a candidate < 2.
         """
-        trajs = _check_trajectories(trajectories, min_count=3)
+        trajs = check_trajectories(trajectories, min_count=3)
         if isinstance(candidates, (int, str)) or len(candidates) == 0:
             raise ValueError(f"candidates: expected a non-empty list of basis counts, got {candidates!r}")
-        scores: dict[int, float] = {}
-        for n in candidates:
-            n = _check_num_basis(n)
-            total = 0.0
-            for i in range(len(trajs)):
-                promp = cls.fit(trajs[:i] + trajs[i + 1 :], n, **fit_kwargs)
-                total += promp.log_likelihood(trajs[i]).item()
-            scores[n] = total / len(trajs)
+        scores = leave_one_out_scores(lambda others, n: cls.fit(others, n, **fit_kwargs), trajs, candidates)
         best = max(scores, key=scores.__getitem__)
         return best, scores
 
@@ -575,13 +411,3 @@ class ProMP:
         if missing:
             raise ValueError(f"state: missing keys {sorted(missing)}")
         return cls(state["weight_mean"], state["weight_cov"], int(state["num_basis"]), state.get("noise_var"))
-
-
-def _ridge_weights(traj: torch.Tensor, num_basis: int, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """Ridge weights ``[N, D]`` and residual ``[H, D]`` of one trajectory ``[H, D]``."""
-    h = traj.shape[0]
-    z = torch.linspace(0.0, 1.0, h, dtype=traj.dtype, device=traj.device)
-    phi = normalized_gaussian_basis(z, num_basis)  # [H, N]
-    gram = phi.mT @ phi + ridge * h * torch.eye(num_basis, dtype=traj.dtype, device=traj.device)  # [N, N]
-    w = torch.linalg.solve(gram, phi.mT @ traj)  # [N, D]
-    return w, traj - phi @ w
