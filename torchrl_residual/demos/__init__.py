@@ -11,14 +11,12 @@ from torchrl_residual.demos.dataset import (
     CSV_COLUMNS,
     FORMAT_VERSION,
     MIN_DEMONSTRATIONS,
-    MIN_SAMPLES,
-    QUAT_NORM_TOL,
-    Demonstration,
     load_demonstrations,
     read_csv_demonstration,
     save_demonstrations,
     write_csv_demonstration,
 )
+from torchrl_residual.demos.demonstration import MIN_SAMPLES, QUAT_NORM_TOL, Demonstration
 from torchrl_residual.demos.demonstrator import (
     DemonstratorConfig,
     DemonstratorOutput,

@@ -24,7 +24,7 @@ from typing import NamedTuple
 
 import torch
 
-from torchrl_residual.demos.dataset import Demonstration
+from torchrl_residual.demos.demonstration import Demonstration
 from torchrl_residual.demos.region import GOAL_POSE, StartRegion
 from torchrl_residual.geometry import axis_angle_to_quat, check_unit_quat, quat_multiply, quat_slerp
 
@@ -354,6 +354,16 @@ def record_demonstrations(
 
     ``record_demonstrations(5, seed=0)`` with the default config and region reproduces
     :data:`~torchrl_residual.demos.DEFAULT_DEMOS`.
+
+    Raises:
+        ValueError: ``seed`` not an int, ``num_demos < 1``, or a ``config``/``region`` of the wrong type.
+
+    Examples:
+        >>> demos = record_demonstrations(2, seed=1, config=DemonstratorConfig(mocap_position_m=0.0))
+        >>> [d.name for d in demos], demos[0].pose.shape[-1]
+        (['demo_0', 'demo_1'], 7)
+        >>> bool(torch.allclose(demos[0].position[-1], GOAL_POSE[:3], atol=2e-3))  # ends on the goal
+        True
     """
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise ValueError(f"seed: expected an int, got {seed!r}")

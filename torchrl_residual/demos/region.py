@@ -50,8 +50,8 @@ class StartRegion:
         |\log(q \circ q_g^{-1})|_k \le \theta_k \ \text{(per axis-angle component } k\text{)},
 
     with ``c = center``, ``h = half_extent``, ``theta = radians(max_angle_deg)`` and ``q_g`` the
-    goal orientation ``GOAL_POSE[3:]`` (the identity). The defaults follow the feasibility study:
-    15 cm above the goal, ±3, ±3, ±2 cm and ±3 degrees about each axis.
+    goal orientation ``GOAL_POSE[3:]`` (the identity). The default region lies 15 cm above the goal,
+    ±3, ±3, ±2 cm wide and ±3 degrees about each axis.
 
     Args:
         center: box centre ``(x, y, z)`` in T, metres.

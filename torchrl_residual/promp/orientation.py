@@ -101,6 +101,15 @@ class OrientationMean:
         Raises:
             ValueError: no sequence, a sequence not ``[H, 4]`` with ``H >= 2``, non-unit or non-finite
                 quaternions, ``num_phases < 2``.
+
+        Examples:
+            >>> from torchrl_residual.demos import DEFAULT_DEMOS, load_demonstrations
+            >>> demos = load_demonstrations(DEFAULT_DEMOS)
+            >>> mean = OrientationMean.fit([d.quaternion for d in demos], num_phases=100)
+            >>> mean
+            OrientationMean(num_phases=100, dtype=torch.float64)
+            >>> mean.orientation(torch.rand(8, 1, dtype=torch.float64)).shape  # one phase per env
+            torch.Size([8, 1, 4])
         """
         if isinstance(num_phases, bool) or not isinstance(num_phases, int) or num_phases < 2:
             raise ValueError(f"num_phases: expected an integer >= 2, got {num_phases!r}")
@@ -155,6 +164,16 @@ def interest_to_end_effector(interest_pose: torch.Tensor, grasp: torch.Tensor) -
 
     Returns:
         ``[*B, 7]``.
+
+    Raises:
+        ValueError: a pose not ``[..., 7]``, not finite, with a non-unit quaternion, or shapes that do not
+            broadcast.
+
+    Examples:
+        >>> interest = torch.tensor([[0.0, 0.0, 0.1, 1.0, 0.0, 0.0, 0.0]], dtype=torch.float64)  # [B=1, 7]
+        >>> grasp = torch.tensor([0.0, 0.0, 0.02, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64)  # X_IE
+        >>> interest_to_end_effector(interest, grasp)
+        tensor([[0.0000, 0.0000, 0.1200, 1.0000, 0.0000, 0.0000, 0.0000]], dtype=torch.float64)
     """
     interest_pose, grasp = torch.as_tensor(interest_pose), torch.as_tensor(grasp)
     for name, pose in (("interest_pose", interest_pose), ("grasp", grasp)):

@@ -37,6 +37,12 @@ def sample_start(promp: ProMP, seed: int = 0, max_sigma: float = 2.0) -> torch.T
 
     Draws are repeated until one lies within ``max_sigma`` Mahalanobis units of the mean, so the new start is
     inside the demonstrated distribution (the paper generalises to such starts only, Sec. III-D).
+
+    Examples:
+        >>> z = torch.linspace(0, 1, 60, dtype=torch.float64)[:, None]
+        >>> promp = ProMP.fit([(0.03 * k + 0.1) * (1 - z).expand(60, 3) for k in range(4)], num_basis=6)
+        >>> sample_start(promp, seed=0).shape
+        torch.Size([3])
     """
     g = torch.Generator().manual_seed(seed)
     mean, cov = promp.mean(0.0)[0], promp.cov(0.0)[0]  # [D], [D, D]
@@ -68,7 +74,20 @@ def plot_promp(
         scale, unit: positions are drawn times ``scale`` in ``unit`` (metres to millimetres by default).
 
     Returns:
-        The figure (closed by the caller, or saved and kept open if ``out`` is None).
+        The figure, saved to ``out`` when given; the caller closes it (``plt.close(fig)``).
+
+    Raises:
+        ValueError: a batched ProMP, or ``start`` not of shape ``[D]``.
+
+    Examples:
+        >>> z = torch.linspace(0, 1, 60, dtype=torch.float64)[:, None]  # [H, 1]
+        >>> demos = [(0.03 * k + 0.1) * (1 - z).expand(60, 3) for k in range(4)]  # [H, 3] each, metres
+        >>> promp = ProMP.fit(demos, num_basis=6)
+        >>> start = sample_start(promp, seed=0)  # [3]
+        >>> fig = plot_promp(demos, promp, promp.condition(0.0, start, 1e-6), start)
+        >>> len(fig.axes)  # x, y, z against the phase, and the 3-D path
+        4
+        >>> plt.close(fig)
     """
     if promp.batch_shape or conditioned.batch_shape:
         raise ValueError("promp, conditioned: expected unbatched ProMPs")
