@@ -19,12 +19,12 @@ default), sampled at 100 Hz. Everything is batched over demonstrations in torch.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
 from typing import NamedTuple
 
 import torch
 
 from torchrl_residual.demos.demonstration import Demonstration
+from torchrl_residual.demos.demonstrator_config import DemonstratorConfig
 from torchrl_residual.demos.region import GOAL_POSE, StartRegion
 from torchrl_residual.geometry import axis_angle_to_quat, check_unit_quat, quat_multiply, quat_slerp
 
@@ -35,127 +35,6 @@ __all__ = [
     "minimum_jerk",
     "record_demonstrations",
 ]
-
-_RANGES = (
-    "approach_duration_s",
-    "descent_duration_s",
-    "hold_duration_s",
-    "pre_insertion_height_m",
-    "via_lift_m",
-    "speed_skew",
-    "orientation_align_fraction",
-    "wobble_frequency_hz",
-    "tremor_band_hz",
-)
-_SCALES = (
-    "rate_hz",
-    "via_lateral_m",
-    "wobble_position_m",
-    "wobble_angle_deg",
-    "tremor_position_m",
-    "tremor_angle_deg",
-    "mocap_position_m",
-    "mocap_angle_deg",
-)
-
-
-@dataclass(frozen=True)
-class DemonstratorConfig:
-    """Parameters of the demonstrator; ranges ``(low, high)`` are sampled uniformly per demonstration.
-
-    Attributes:
-        rate_hz: sampling rate of the motion capture.
-        approach_duration_s: duration of the approach from the start to the pre-insertion pose.
-        descent_duration_s: duration of the straight descent from the pre-insertion pose to the goal.
-        hold_duration_s: time at rest on the goal before the recording stops. The three durations
-            add up to 5.0-7.6 s by default, hence 501-761 samples; the
-            hold (the hand keeps the shape in the pocket before the recording stops) gives the
-            ProMP a flat end at the goal.
-        pre_insertion_height_m: height of the pre-insertion pose above the goal. Above the 70 mm
-            pocket walls of the task (the blue and green frames are two 35 mm cubes high) by
-            15-30 mm by default, so the approach never moves sideways below the wall tops.
-        via_lateral_m: the via-point (middle of the approach path) is offset from the straight line
-            by up to this much in x and y.
-        via_lift_m: and lifted by this much in z (a human arcs over the target).
-        speed_skew: exponent ``gamma`` of the time law ``s = mj(tau ** gamma)``: below 1 the hand moves
-            early and slows down late, above 1 the opposite.
-        orientation_align_fraction: the orientation reaches the goal orientation at this fraction of
-            the approach.
-        wobble_position_m, wobble_angle_deg: RMS per axis of the low-frequency wobble at its peak.
-        wobble_frequency_hz: frequency range of its sinusoids (two per axis).
-        tremor_position_m, tremor_angle_deg: RMS per axis of the hand tremor.
-        tremor_band_hz: frequency band of the tremor.
-        mocap_position_m, mocap_angle_deg: standard deviation per axis of the white motion-capture
-            noise on the position and on the rotation vector.
-    """
-
-    rate_hz: float = 100.0
-    approach_duration_s: tuple[float, float] = (3.0, 4.4)
-    descent_duration_s: tuple[float, float] = (1.4, 2.2)
-    hold_duration_s: tuple[float, float] = (0.6, 1.0)
-    pre_insertion_height_m: tuple[float, float] = (0.085, 0.10)
-    via_lateral_m: float = 0.02
-    via_lift_m: tuple[float, float] = (0.0, 0.03)
-    speed_skew: tuple[float, float] = (0.8, 1.25)
-    orientation_align_fraction: tuple[float, float] = (0.6, 0.95)
-    wobble_position_m: float = 0.003
-    wobble_angle_deg: float = 1.5
-    wobble_frequency_hz: tuple[float, float] = (0.3, 1.2)
-    tremor_position_m: float = 2e-4
-    tremor_angle_deg: float = 0.05
-    tremor_band_hz: tuple[float, float] = (8.0, 12.0)
-    mocap_position_m: float = 5e-4
-    mocap_angle_deg: float = 0.5
-
-    def __post_init__(self) -> None:
-        for name in _RANGES:
-            value = getattr(self, name)
-            try:
-                low, high = (float(v) for v in value)
-            except (TypeError, ValueError):
-                raise ValueError(f"DemonstratorConfig.{name}: expected (low, high), got {value!r}") from None
-            if not (math.isfinite(low) and math.isfinite(high) and 0 <= low <= high):
-                raise ValueError(
-                    f"DemonstratorConfig.{name}: expected finite 0 <= low <= high, got {value!r}"
-                )
-            object.__setattr__(self, name, (low, high))
-        for name in _SCALES:
-            value = getattr(self, name)
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, (int, float))
-                or not math.isfinite(value)
-                or value < 0
-            ):
-                raise ValueError(f"DemonstratorConfig.{name}: expected a finite number >= 0, got {value!r}")
-            object.__setattr__(self, name, float(value))
-        if self.rate_hz <= 0:
-            raise ValueError(f"DemonstratorConfig.rate_hz: must be positive, got {self.rate_hz}")
-        if self.approach_duration_s[0] <= 0 or self.descent_duration_s[0] <= 0:
-            raise ValueError("DemonstratorConfig: approach and descent durations must be positive")
-        if self.speed_skew[0] <= 2.0 / 3.0:
-            raise ValueError(
-                f"DemonstratorConfig.speed_skew: must exceed 2/3 (zero start velocity and acceleration), "
-                f"got {self.speed_skew}"
-            )
-        if self.orientation_align_fraction[0] <= 0 or self.orientation_align_fraction[1] > 1:
-            raise ValueError(
-                "DemonstratorConfig.orientation_align_fraction: must lie in (0, 1], "
-                f"got {self.orientation_align_fraction}"
-            )
-        low, high = self.tremor_band_hz
-        if not (0 < low < high < self.rate_hz / 2):
-            raise ValueError(
-                f"DemonstratorConfig.tremor_band_hz: need 0 < low < high < rate_hz / 2 = {self.rate_hz / 2}, "
-                f"got {self.tremor_band_hz}"
-            )
-
-    def replace(self, **changes) -> DemonstratorConfig:
-        """A copy with some fields changed (validated again)."""
-        unknown = set(changes) - {f.name for f in fields(self)}
-        if unknown:
-            raise ValueError(f"DemonstratorConfig.replace: unknown field(s) {sorted(unknown)}")
-        return DemonstratorConfig(**{**{f.name: getattr(self, f.name) for f in fields(self)}, **changes})
 
 
 class DemonstratorOutput(NamedTuple):
@@ -200,9 +79,85 @@ def _band_limited(
     return noise / noise.pow(2).mean(1, keepdim=True).sqrt().clamp_min(1e-300)
 
 
-def _rotate(rotvec: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    """``exp(rotvec) ∘ q``, a perturbation expressed in T. ``[*B, 4]``."""
-    return quat_multiply(axis_angle_to_quat(rotvec), q)
+def _perturb(
+    position: torch.Tensor, orientation: torch.Tensor, noise: torch.Tensor, metres: float, degrees: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(p + metres · n_p, exp(radians(degrees) · n_r) ∘ q)`` for ``noise = [n_p, n_r] [*B, 6]`` (in T)."""
+    rotvec = math.radians(degrees) * noise[..., 3:]  # [*B, 3]
+    return position + metres * noise[..., :3], quat_multiply(axis_angle_to_quat(rotvec), orientation)
+
+
+class _Draws(NamedTuple):
+    """Per-demonstration parameters, each ``[N]`` (``via`` is ``[N, 3]``), drawn by :func:`_draw`."""
+
+    t_approach: torch.Tensor
+    t_descent: torch.Tensor
+    t_hold: torch.Tensor
+    height: torch.Tensor
+    via: torch.Tensor
+    gamma: torch.Tensor
+    align: torch.Tensor
+
+
+def _draw(n: int, cfg: DemonstratorConfig, generator: torch.Generator) -> _Draws:
+    """One uniform draw ``[N, 11]`` mapped onto the config's ranges; columns 9-10 are reserved, so that
+    adding a parameter does not shift the later draws."""
+    u = torch.rand(n, 11, generator=generator, dtype=torch.float64)  # [N, 11]
+    lateral = (2 * u[:, 4:6] - 1) * cfg.via_lateral_m  # [N, 2]
+    via = torch.cat([lateral, _uniform(u[:, 6:7], cfg.via_lift_m)], -1)  # [N, 3]
+    return _Draws(
+        t_approach=_uniform(u[:, 0], cfg.approach_duration_s),
+        t_descent=_uniform(u[:, 1], cfg.descent_duration_s),
+        t_hold=_uniform(u[:, 2], cfg.hold_duration_s),
+        height=_uniform(u[:, 3], cfg.pre_insertion_height_m),
+        via=via,
+        gamma=_uniform(u[:, 7], cfg.speed_skew),
+        align=_uniform(u[:, 8], cfg.orientation_align_fraction),
+    )
+
+
+def _intended_path(
+    starts: torch.Tensor, goal: torch.Tensor, p: _Draws, t: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The motion without wobble: ``(position [N, H, 3], orientation [N, H, 4], tau_a [N, H])``.
+
+    Position: a quadratic Bézier curve from the start through the via-point to the pre-insertion pose,
+    traversed with the skewed minimum-jerk law ``s = mj(tau_a^gamma)``, then a straight minimum-jerk
+    descent. Orientation: slerp from the start to the goal orientation, aligned at ``align · t_approach``.
+    """
+    n, h = starts.shape[0], t.shape[0]
+    tt = t[None, :]  # [1, H]
+    p0 = starts[:, :3]  # [N, 3]
+    p_pre = goal[:3] + torch.stack([torch.zeros_like(p.height), torch.zeros_like(p.height), p.height], -1)
+    control = 0.5 * (p0 + p_pre) + 2.0 * p.via  # [N, 3], the curve passes mid + via at s = 1/2
+    tau_a = (tt / p.t_approach[:, None]).clamp(0.0, 1.0)  # [N, H]
+    s = minimum_jerk(tau_a ** p.gamma[:, None])[..., None]  # [N, H, 1]
+    bezier = (
+        (1 - s) ** 2 * p0[:, None] + 2 * s * (1 - s) * control[:, None] + s**2 * p_pre[:, None]
+    )  # [N, H, 3]
+    s_d = minimum_jerk((tt - p.t_approach[:, None]) / p.t_descent[:, None])[..., None]  # [N, H, 1]
+    position = bezier + s_d * (goal[:3] - p_pre)[:, None]  # [N, H, 3]
+    s_q = minimum_jerk(tt / (p.align * p.t_approach)[:, None])[..., None]  # [N, H, 1]
+    q0 = starts[:, None, 3:].expand(n, h, 4)  # [N, H, 4]
+    orientation = quat_slerp(q0, goal[3:].expand(n, h, 4), s_q)  # [N, H, 4]
+    return position, orientation, tau_a
+
+
+def _wobble(
+    t: torch.Tensor, tau_a: torch.Tensor, band: tuple[float, float], generator: torch.Generator
+) -> torch.Tensor:
+    """Low-frequency wobble ``[N, H, 6]``: two sines per axis with frequencies in ``band`` (Hz), rising
+    over the first 20 % of the approach and decaying to zero at the pre-insertion pose; RMS 1 at the peak
+    (two unit sines of RMS ``1/sqrt(2)`` each)."""
+    n = tau_a.shape[0]
+    w = torch.rand(n, 2, 2, 6, generator=generator, dtype=torch.float64)  # [N, K, (freq, phase), 6]
+    freq = _uniform(w[:, :, 0], band)  # [N, K, 6]
+    phase = 2 * math.pi * w[:, :, 1]  # [N, K, 6]
+    wave = torch.sin(2 * math.pi * freq[:, None] * t[None, :, None, None] + phase[:, None]).sum(
+        2
+    )  # [N, H, 6]
+    envelope = (minimum_jerk(tau_a / 0.2) * (1 - minimum_jerk(tau_a)))[..., None]  # [N, H, 1]
+    return wave * envelope
 
 
 class ScriptedDemonstrator:
@@ -232,6 +187,10 @@ class ScriptedDemonstrator:
         Args:
             starts: ``[N, 7]`` start poses of I in T (N >= 1); the path starts there exactly, at rest.
             generator: a CPU generator; the result is a deterministic function of its state.
+
+        Raises:
+            ValueError: ``starts`` not a finite ``[N, 7]`` tensor with unit quaternions, or ``generator`` not
+                a CPU ``torch.Generator``.
         """
         cfg = self.config
         if (
@@ -250,84 +209,30 @@ class ScriptedDemonstrator:
         check_unit_quat(starts[:, 3:], "starts[:, 3:]")
         n = starts.shape[0]
         goal = GOAL_POSE.to(starts)  # [7]
-
-        # Per-demonstration parameters, one uniform draw [N, 11].
-        u = torch.rand(n, 11, generator=generator, dtype=torch.float64)
-        t_approach = _uniform(u[:, 0], cfg.approach_duration_s)  # [N]
-        t_descent = _uniform(u[:, 1], cfg.descent_duration_s)  # [N]
-        t_hold = _uniform(u[:, 2], cfg.hold_duration_s)  # [N]
-        height = _uniform(u[:, 3], cfg.pre_insertion_height_m)  # [N]
-        via = torch.stack(
-            [
-                (2 * u[:, 4] - 1) * cfg.via_lateral_m,
-                (2 * u[:, 5] - 1) * cfg.via_lateral_m,
-                _uniform(u[:, 6], cfg.via_lift_m),
-            ],
-            -1,
-        )  # [N, 3]
-        gamma = _uniform(u[:, 7], cfg.speed_skew)  # [N]
-        align = _uniform(u[:, 8], cfg.orientation_align_fraction)  # [N]
-        # u[:, 9:] reserved so that adding a parameter does not shift the later draws.
-
-        duration = t_approach + t_descent + t_hold  # [N]
+        p = _draw(n, cfg, generator)
+        duration = p.t_approach + p.t_descent + p.t_hold  # [N]
         length = torch.floor(duration * cfg.rate_hz + 1e-9).to(torch.int64) + 1  # [N]
-        h = int(length.max())
-        t = torch.arange(h, dtype=torch.float64) / cfg.rate_hz  # [H]
-        tt = t[None, :]  # [1, H]
+        t = torch.arange(int(length.max()), dtype=torch.float64) / cfg.rate_hz  # [H]
 
-        # Position: quadratic Bézier through the via-point, skewed minimum jerk, then straight descent.
-        p0 = starts[:, :3]  # [N, 3]
-        p_pre = goal[:3] + torch.stack(
-            [torch.zeros_like(height), torch.zeros_like(height), height], -1
-        )  # [N, 3]
-        control = 0.5 * (p0 + p_pre) + 2.0 * via  # [N, 3], the curve passes mid + via at s = 1/2
-        tau_a = (tt / t_approach[:, None]).clamp(0.0, 1.0)  # [N, H]
-        s = minimum_jerk(tau_a ** gamma[:, None])[..., None]  # [N, H, 1]
-        bezier = (
-            (1 - s) ** 2 * p0[:, None] + 2 * s * (1 - s) * control[:, None] + s**2 * p_pre[:, None]
-        )  # [N, H, 3]
-        s_d = minimum_jerk((tt - t_approach[:, None]) / t_descent[:, None])[..., None]  # [N, H, 1]
-        position = bezier + s_d * (goal[:3] - p_pre)[:, None]  # [N, H, 3]
-
-        # Orientation: slerp from the start to the goal orientation, aligned before the pre-insertion pose.
-        s_q = minimum_jerk(tt / (align * t_approach)[:, None])[..., None]  # [N, H, 1]
-        q0 = starts[:, None, 3:].expand(n, h, 4)
-        orientation = quat_slerp(q0, goal[3:].expand(n, h, 4), s_q)  # [N, H, 4]
-
-        # Low-frequency wobble: two sinusoids per axis, rising over the first 20 % of the approach
-        # and decaying to zero at the pre-insertion pose.
-        w = torch.rand(n, 2, 2, 6, generator=generator, dtype=torch.float64)  # [N, K, (freq, phase), 6]
-        freq = _uniform(w[:, :, 0], cfg.wobble_frequency_hz)  # [N, K, 6]
-        phase = 2 * math.pi * w[:, :, 1]  # [N, K, 6]
-        wave = torch.sin(2 * math.pi * freq[:, None] * t[None, :, None, None] + phase[:, None]).sum(
-            2
-        )  # [N, H, 6]
-        envelope = (minimum_jerk(tau_a / 0.2) * (1 - minimum_jerk(tau_a)))[..., None]  # [N, H, 1]
-        wobble = wave * envelope  # [N, H, 6]; two unit sines of RMS 1/sqrt(2) each: RMS 1 at the peak
-        position = position + cfg.wobble_position_m * wobble[..., :3]
-        orientation = _rotate(math.radians(cfg.wobble_angle_deg) * wobble[..., 3:], orientation)
+        position, orientation, tau_a = _intended_path(starts, goal, p, t)  # [N, H, 3], [N, H, 4], [N, H]
+        wobble = _wobble(t, tau_a, cfg.wobble_frequency_hz, generator)  # [N, H, 6]
+        position, orientation = _perturb(
+            position, orientation, wobble, cfg.wobble_position_m, cfg.wobble_angle_deg
+        )
         path = torch.cat([position, orientation], -1)  # [N, H, 7]
 
         # Hand tremor: band-limited Gaussian noise, unit RMS scaled per axis.
-        tremor = _band_limited(n, h, 6, cfg.rate_hz, cfg.tremor_band_hz, generator)  # [N, H, 6]
+        tremor = _band_limited(n, t.shape[0], 6, cfg.rate_hz, cfg.tremor_band_hz, generator)  # [N, H, 6]
         hand = torch.cat(
-            [
-                position + cfg.tremor_position_m * tremor[..., :3],
-                _rotate(math.radians(cfg.tremor_angle_deg) * tremor[..., 3:], orientation),
-            ],
-            -1,
+            _perturb(position, orientation, tremor, cfg.tremor_position_m, cfg.tremor_angle_deg), -1
         )  # [N, H, 7]
 
         # Motion capture: white Gaussian noise on the position and on the rotation vector.
-        noise = torch.randn(n, h, 6, generator=generator, dtype=torch.float64)  # [N, H, 6]
+        noise = torch.randn(n, t.shape[0], 6, generator=generator, dtype=torch.float64)  # [N, H, 6]
         measured = torch.cat(
-            [
-                hand[..., :3] + cfg.mocap_position_m * noise[..., :3],
-                _rotate(math.radians(cfg.mocap_angle_deg) * noise[..., 3:], hand[..., 3:]),
-            ],
-            -1,
+            _perturb(hand[..., :3], hand[..., 3:], noise, cfg.mocap_position_m, cfg.mocap_angle_deg), -1
         )  # [N, H, 7]
-        return DemonstratorOutput(t, length, path, hand, measured, t_approach + t_descent)
+        return DemonstratorOutput(t, length, path, hand, measured, p.t_approach + p.t_descent)
 
     def record(self, num_demos: int, generator: torch.Generator) -> list[Demonstration]:
         """Sample ``num_demos`` starts spread over the region (Latin hypercube) and return the recordings."""
