@@ -1,6 +1,7 @@
 """Object-centric ProMPs (paper Sec. III-B, III-D): position ProMP, average orientation, grasp composition.
 
-Modules, composed in one direction: :mod:`~torchrl_residual.promp.basis` (phase and basis functions),
+Modules, composed in one direction: :mod:`~torchrl_residual.promp.checks` (input checks at the boundary),
+:mod:`~torchrl_residual.promp.basis` (the basis functions of the phase),
 :mod:`~torchrl_residual.promp.fitting` (learning from demonstrations),
 :mod:`~torchrl_residual.promp.conditioning` (the Kalman-gain update),
 :mod:`~torchrl_residual.promp.likelihood` (trajectory likelihood, basis-count search),

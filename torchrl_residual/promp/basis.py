@@ -19,42 +19,14 @@ from typing import Any
 
 import torch
 
-__all__ = ["BASIS_BANDWIDTH", "BASIS_MARGIN", "as_phase", "check_num_basis", "normalized_gaussian_basis"]
+from torchrl_residual.promp.checks import as_phase, check_num_basis
+
+__all__ = ["BASIS_BANDWIDTH", "BASIS_MARGIN", "normalized_gaussian_basis"]
 
 BASIS_MARGIN = 0.5
 """Basis centres extend this many [0, 1]-spacings ``1/(N-1)`` beyond each end of the phase range."""
 BASIS_BANDWIDTH = 3.0
 """Gaussian width ``σ = Δc / sqrt(BASIS_BANDWIDTH)`` with ``Δc`` the centre spacing."""
-
-
-def check_num_basis(num_basis: Any) -> int:
-    """``num_basis`` if it is an integer ``>= 2``, else ``ValueError`` naming it."""
-    if isinstance(num_basis, bool) or not isinstance(num_basis, int) or num_basis < 2:
-        raise ValueError(f"num_basis: expected an integer >= 2, got {num_basis!r}")
-    return num_basis
-
-
-def as_phase(z: Any, name: str = "z", dtype: torch.dtype = torch.float64, device: Any = None) -> torch.Tensor:
-    """Phase tensor in [0, 1] (any shape), or ``ValueError`` naming ``name``.
-
-    Floating tensors keep their dtype; integer tensors and other inputs become ``dtype``.
-    """
-    if isinstance(z, torch.Tensor):
-        if not (z.is_floating_point() or z.dtype in (torch.int64, torch.int32)):
-            raise ValueError(f"{name}: expected a real tensor of phases, got dtype {z.dtype}")
-        z = z.to(dtype=dtype if not z.is_floating_point() else z.dtype, device=device or z.device)
-    else:
-        try:
-            z = torch.as_tensor(z, dtype=dtype, device=device)
-        except (TypeError, ValueError, RuntimeError) as err:
-            raise ValueError(f"{name}: expected phases in [0, 1], got {z!r}") from err
-    if z.numel():
-        if not torch.isfinite(z).all():
-            raise ValueError(f"{name}: phase contains NaN or Inf")
-        lo, hi = z.min().item(), z.max().item()
-        if lo < 0.0 or hi > 1.0:
-            raise ValueError(f"{name}: phase must lie in [0, 1], got values in [{lo:.6g}, {hi:.6g}]")
-    return z
 
 
 def _centres_and_width(num_basis: int, dtype: torch.dtype, device: Any) -> tuple[torch.Tensor, float]:

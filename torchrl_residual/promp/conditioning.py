@@ -12,42 +12,9 @@ update does not depend on ``y``, so an unbatched ``Σ_ω`` and ``Σ_y`` give one
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 
-__all__ = ["check_observation", "condition_gaussian"]
-
-
-def check_observation(
-    y: Any, cov_y: Any, dim: int, dtype: torch.dtype, device: torch.device
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(y [*B, D], Σ_y [*B, D, D])`` as tensors of ``dtype``; a number ``s`` for ``cov_y`` is ``s I``.
-
-    Raises:
-        ValueError: ``y`` not ``[*B, D]`` or not finite; ``cov_y`` of the wrong shape, not finite, not
-            symmetric or not positive definite.
-    """
-    y = torch.as_tensor(y)
-    if y.ndim < 1 or y.shape[-1] != dim:
-        raise ValueError(f"y: expected shape [*B, {dim}], got {tuple(y.shape)}")
-    if not torch.isfinite(y).all():
-        raise ValueError("y: contains NaN or Inf")
-    y = y.to(dtype=dtype, device=device)
-    cov_y = torch.as_tensor(cov_y, dtype=dtype, device=device)
-    if cov_y.ndim == 0:
-        cov_y = cov_y * torch.eye(dim, dtype=dtype, device=device)
-    if cov_y.ndim < 2 or cov_y.shape[-2:] != (dim, dim):
-        raise ValueError(
-            f"cov_y: expected shape [{dim}, {dim}] or [*B, {dim}, {dim}], got {tuple(cov_y.shape)}"
-        )
-    if not torch.isfinite(cov_y).all():
-        raise ValueError("cov_y: contains NaN or Inf")
-    if (cov_y - cov_y.mT).abs().max().item() > 1e-8 * cov_y.abs().max().clamp_min(1e-300).item():
-        raise ValueError("cov_y: not symmetric")
-    if (torch.linalg.cholesky_ex(cov_y).info != 0).any():
-        raise ValueError("cov_y: not positive definite")
-    return y, cov_y
+__all__ = ["condition_gaussian"]
 
 
 def condition_gaussian(

@@ -29,77 +29,11 @@ likelihood only, not the paper's marginal ``Φ_z^T Σ_ω Φ_z``.
 
 from __future__ import annotations
 
-import math
-from collections.abc import Sequence
-from typing import Any
-
 import torch
 
 from torchrl_residual.promp.basis import normalized_gaussian_basis
 
-__all__ = ["SHRINKAGE_TARGETS", "check_fit_arguments", "check_trajectories", "fit_gaussian", "ridge_weights"]
-
-SHRINKAGE_TARGETS = ("diagonal", "identity")
-"""Targets of the covariance shrinkage: correlations towards 0, or towards ``tr(S)/DN · I``."""
-
-
-def check_trajectories(trajectories: Any, min_count: int = 2) -> list[torch.Tensor]:
-    """List of ``[H_i, D]`` float tensors (common dtype, float64 for non-float input), validated.
-
-    Raises:
-        ValueError: naming ``trajectories`` or ``trajectories[i]``: not a list or ``[num_demos, H, D]``
-            tensor, fewer than ``min_count``, a shape not ``[H, D]`` with ``H >= 2``, NaN/Inf, or
-            dimensions that differ.
-    """
-    if isinstance(trajectories, torch.Tensor):
-        if trajectories.ndim != 3:
-            raise ValueError(
-                f"trajectories: a tensor must be [num_demos, H, D], got shape {tuple(trajectories.shape)}"
-            )
-        trajectories = list(trajectories.unbind(0))
-    if not isinstance(trajectories, Sequence) or isinstance(trajectories, str):
-        raise ValueError(
-            f"trajectories: expected a list of [H_i, D] tensors, got {type(trajectories).__name__}"
-        )
-    if len(trajectories) < min_count:
-        raise ValueError(f"trajectories: need at least {min_count} trajectories, got {len(trajectories)}")
-    out = []
-    for i, traj in enumerate(trajectories):
-        traj = torch.as_tensor(traj)
-        if traj.ndim != 2 or traj.shape[0] < 2 or traj.shape[1] < 1:
-            raise ValueError(f"trajectories[{i}]: expected shape [H, D] with H >= 2, got {tuple(traj.shape)}")
-        if not traj.is_floating_point():
-            traj = traj.to(torch.float64)
-        if not torch.isfinite(traj).all():
-            raise ValueError(f"trajectories[{i}]: contains NaN or Inf")
-        out.append(traj)
-    dim = out[0].shape[1]
-    for i, traj in enumerate(out):
-        if traj.shape[1] != dim:
-            raise ValueError(
-                f"trajectories[{i}]: dimension {traj.shape[1]} differs from trajectories[0]'s {dim}"
-            )
-    dtype = out[0].dtype
-    for traj in out[1:]:
-        dtype = torch.promote_types(dtype, traj.dtype)
-    return [traj.to(dtype) for traj in out]
-
-
-def check_fit_arguments(
-    trajs: list[torch.Tensor], num_basis: int, ridge: Any, shrinkage: Any, shrinkage_target: Any
-) -> None:
-    """``ValueError`` naming the argument of :meth:`ProMP.fit` that is out of range."""
-    if not (isinstance(ridge, (int, float)) and math.isfinite(ridge) and ridge >= 0):
-        raise ValueError(f"ridge: expected a finite number >= 0, got {ridge!r}")
-    if not (isinstance(shrinkage, (int, float)) and math.isfinite(shrinkage) and shrinkage >= 0):
-        raise ValueError(f"shrinkage: expected a finite number >= 0, got {shrinkage!r}")
-    if shrinkage_target not in SHRINKAGE_TARGETS:
-        raise ValueError(f"shrinkage_target: expected 'diagonal' or 'identity', got {shrinkage_target!r}")
-    for i, traj in enumerate(trajs):
-        if traj.shape[0] <= num_basis:
-            raise ValueError(
-                f"trajectories[{i}]: has {traj.shape[0]} samples, needs more than num_basis={num_basis}"
-            )
+__all__ = ["fit_gaussian", "ridge_weights"]
 
 
 def ridge_weights(traj: torch.Tensor, num_basis: int, ridge: float) -> tuple[torch.Tensor, torch.Tensor]:

@@ -24,7 +24,8 @@ from typing import Any
 
 import torch
 
-from torchrl_residual.promp.basis import check_num_basis, normalized_gaussian_basis
+from torchrl_residual.promp.basis import normalized_gaussian_basis
+from torchrl_residual.promp.checks import check_num_basis
 
 __all__ = ["cov_factor", "leave_one_out_scores", "trajectory_log_likelihood"]
 

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from torchrl_residual import geometry
-from torchrl_residual.promp.basis import as_phase
+from torchrl_residual.promp.checks import as_phase
 
 __all__ = ["OrientationMean", "interest_to_end_effector", "resample_quaternions"]
 

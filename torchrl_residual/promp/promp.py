@@ -15,14 +15,17 @@ from typing import Any
 
 import torch
 
-from torchrl_residual.promp.basis import as_phase, check_num_basis, normalized_gaussian_basis
-from torchrl_residual.promp.conditioning import check_observation, condition_gaussian
-from torchrl_residual.promp.fitting import (
+from torchrl_residual.promp.basis import normalized_gaussian_basis
+from torchrl_residual.promp.checks import (
+    as_phase,
     check_fit_arguments,
+    check_num_basis,
+    check_observation,
     check_trajectories,
-    fit_gaussian,
-    ridge_weights,
+    check_weights,
 )
+from torchrl_residual.promp.conditioning import condition_gaussian
+from torchrl_residual.promp.fitting import fit_gaussian, ridge_weights
 from torchrl_residual.promp.likelihood import cov_factor, leave_one_out_scores, trajectory_log_likelihood
 
 __all__ = ["ProMP"]
@@ -63,43 +66,9 @@ class ProMP:
         noise_var: torch.Tensor | None = None,
     ) -> None:
         num_basis = check_num_basis(num_basis)
-        weight_mean = torch.as_tensor(weight_mean)
-        weight_cov = torch.as_tensor(weight_cov)
-        if not weight_mean.is_floating_point():
-            weight_mean = weight_mean.to(torch.float64)
-        dtype = torch.promote_types(weight_mean.dtype, weight_cov.dtype)
-        if not dtype.is_floating_point:
-            dtype = torch.float64
-        weight_mean, weight_cov = weight_mean.to(dtype), weight_cov.to(dtype=dtype, device=weight_mean.device)
-        if weight_mean.ndim < 1 or weight_mean.shape[-1] % num_basis or weight_mean.shape[-1] == 0:
-            raise ValueError(
-                f"weight_mean: expected [*B, D*N] with N={num_basis}, got shape {tuple(weight_mean.shape)}"
-            )
-        dn = weight_mean.shape[-1]
-        if weight_cov.ndim < 2 or weight_cov.shape[-2:] != (dn, dn):
-            raise ValueError(f"weight_cov: expected [*B, {dn}, {dn}], got shape {tuple(weight_cov.shape)}")
-        try:
-            batch_shape = torch.broadcast_shapes(weight_mean.shape[:-1], weight_cov.shape[:-2])
-        except RuntimeError as err:
-            raise ValueError(
-                f"weight_cov: batch shape {tuple(weight_cov.shape[:-2])} does not broadcast with "
-                f"weight_mean's {tuple(weight_mean.shape[:-1])}"
-            ) from err
-        for name, t in (("weight_mean", weight_mean), ("weight_cov", weight_cov)):
-            if not torch.isfinite(t).all():
-                raise ValueError(f"{name}: contains NaN or Inf")
-        asym = (weight_cov - weight_cov.mT).abs().max().item()
-        scale = weight_cov.diagonal(dim1=-2, dim2=-1).abs().max().item()
-        if asym > 1e-6 * max(scale, torch.finfo(dtype).tiny) + 1e-300:
-            raise ValueError(f"weight_cov: not symmetric (max |Σ - Σ^T| = {asym:.3g})")
-        if noise_var is not None:
-            noise_var = torch.as_tensor(noise_var, dtype=dtype, device=weight_mean.device).reshape(-1)
-            if noise_var.shape != (dn // num_basis,):
-                raise ValueError(
-                    f"noise_var: expected shape [{dn // num_basis}], got {tuple(noise_var.shape)}"
-                )
-            if not torch.isfinite(noise_var).all() or (noise_var <= 0).any():
-                raise ValueError("noise_var: must be finite and positive")
+        weight_mean, weight_cov, noise_var, batch_shape = check_weights(
+            weight_mean, weight_cov, num_basis, noise_var
+        )
         self._mean = weight_mean  # [*Bm, DN]
         self._cov = weight_cov  # [*Bc, DN, DN]
         self._num_basis = num_basis
@@ -193,12 +162,15 @@ class ProMP:
         return cov.expand(*out_batch, *cov.shape[-3:])
 
     def var(self, z: torch.Tensor | float) -> torch.Tensor:
-        """Per-phase marginal variance (diagonal of :meth:`cov`), ``[*B, T, D]``, clamped at 0."""
+        """Per-phase marginal variance, the diagonal of :meth:`cov`, ``[*B, T, D]``, clamped at 0.
+
+        ``σ_d^2(z) = φ_z^T Σ_{dd} φ_z`` with ``Σ_{dd}`` dimension ``d``'s ``[N, N]`` block of ``Σ_ω``.
+        """
         phi, out_batch = self._phase_basis(z)
         d, n = self.dim, self._num_basis
         blocks = (
             self._cov.unflatten(-1, (d, n)).unflatten(-3, (d, n)).diagonal(dim1=-4, dim2=-2)
-        )  # [*Bc, N, N, D]
+        )  # [*Bc, N, N, D]  Σ_dd for every d
         var = torch.einsum("...tn,...nmd,...tm->...td", phi, blocks, phi).clamp_min(0.0)  # [*B, T, D]
         return var.expand(*out_batch, *var.shape[-2:])
 
