@@ -397,7 +397,7 @@ def test_goal_pose_is_identity():
     assert torch.equal(GOAL_POSE, torch.tensor([0, 0, 0, 1, 0, 0, 0], dtype=torch.float64))
 
 
-def test_start_region_defaults_match_feasibility_study():
+def test_start_region_defaults():
     r = StartRegion()
     assert r.center == (0.0, 0.0, 0.15) and r.half_extent == (0.03, 0.03, 0.02)
     assert r.max_angle_deg == (3.0, 3.0, 3.0)
