@@ -284,33 +284,41 @@ def test_low_gains_imprecise_high_gains_ten_times_tighter(physics, base_physics)
     assert ang_high < ang_low
 
 
-def test_known_block_mass_and_no_friction_track_better(physics, base_physics):
+def _home_physics(effects=None):
+    arena, _, _ = build_arena(effects=effects)
+    physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
+    physics.data.qpos[:7] = P.HOME_QPOS
+    physics.forward()
+    return physics
+
+
+def test_known_block_mass_and_no_friction_track_better(physics):
     err_all, _, _ = _steady_error(physics, ImpedanceGains.low())
-    ideal = base_physics.copy(share_model=False)
-    ideal.data.qpos[:7] = P.HOME_QPOS
-    ideal.forward()
+    ideal = _home_physics(UnmodelledEffects.none())
     err_none, _, ctrl = _steady_error(ideal, ImpedanceGains.low(), UnmodelledEffects.none())
     assert np.all(ideal.model.dof_frictionloss[:7] == 0.0)
     assert ctrl.block_ids == ()
     assert np.linalg.norm(err_none) < 0.5 * np.linalg.norm(err_all)
 
 
-def test_joint_friction_scale_is_relative_to_the_model_and_idempotent(physics):
-    compiled = physics.model.dof_frictionloss[:7].copy()
+def test_joint_friction_scale_is_applied_where_the_model_is_built(physics):
+    compiled = _home_physics(UnmodelledEffects(joint_friction_scale=1.0)).model.dof_frictionloss[:7].copy()
     assert compiled.min() > 0.1  # the MJCF's fitted Coulomb friction, 0.13-0.39 N m
-    make(physics)  # default scale 1.75
-    np.testing.assert_allclose(physics.model.dof_frictionloss[:7], 1.75 * compiled)
-    make(physics, effects=UnmodelledEffects(joint_friction_scale=1.75))  # does not compound
-    np.testing.assert_allclose(physics.model.dof_frictionloss[:7], 1.75 * compiled)
-    make(physics, effects=UnmodelledEffects(joint_friction_scale=1.0))
-    np.testing.assert_allclose(physics.model.dof_frictionloss[:7], compiled)
-    make(physics, effects=UnmodelledEffects(joint_friction=False))
-    assert np.all(physics.model.dof_frictionloss[:7] == 0.0)
-    make(physics, effects=UnmodelledEffects(joint_friction_scale=0.5))  # restored from the first value seen
-    np.testing.assert_allclose(physics.model.dof_frictionloss[:7], 0.5 * compiled)
+    np.testing.assert_array_equal(physics.model.dof_frictionloss[:7], 1.75 * compiled)  # the default scale
+    half, none = UnmodelledEffects(joint_friction_scale=0.5), UnmodelledEffects.none()
+    for effects, scale in ((half, 0.5), (none, 0.0)):
+        model = _home_physics(effects).model
+        np.testing.assert_array_equal(model.dof_frictionloss[:7], scale * compiled)
+        np.testing.assert_array_equal(model.dof_frictionloss[7:], physics.model.dof_frictionloss[7:])
+    before = physics.model.dof_frictionloss.copy()
+    make(physics, effects=half)  # the controller leaves the model alone
+    make(physics, effects=none)
+    np.testing.assert_array_equal(physics.model.dof_frictionloss, before)
     for bad in (-0.1, float("nan"), float("inf"), True, "2"):
         with pytest.raises(ValueError, match="joint_friction_scale"):
             UnmodelledEffects(joint_friction_scale=bad)
+    with pytest.raises(ValueError, match="effects"):
+        build_arena(effects="none")
 
 
 # -------------------------------------------------------------------------------- validation

@@ -184,20 +184,6 @@ def test_save_strip(tmp_path):
     assert (tmp_path / "strip.png").stat().st_size > 1000
 
 
-def test_privileged_state_is_the_hidden_simulator_state():
-    env = make_env(seed=0, privileged=True)
-    check_env_specs(env)
-    rollout = env.rollout(20)
-    state = rollout["next", "privileged_state"]  # [T, 21]
-    task = env.task
-    qvel = np.asarray(env.physics.data.qvel[task._arm_dofs])
-    np.testing.assert_allclose(state[-1, :7].numpy(), qvel, rtol=1e-5, atol=1e-6)  # joint velocities
-    assert state[:, :7].abs().max() > 0.05  # the arm moves
-    torch.testing.assert_close(state[:, 10:14].norm(dim=-1), torch.ones(20))  # set-point quaternion in T
-    np.testing.assert_allclose(state[-1, 14:].numpy(), task.true_interest_pose, rtol=1e-5, atol=1e-6)
-    assert "privileged_state" not in make_env(seed=0).observation_spec.keys()  # opt-in
-
-
 def test_joint_speed_limit_flags_the_episode_unstable():
     """The qvel criterion reads the live joint velocities (a cached binding read stayed at 0)."""
     env = make_env(seed=0, unstable_qvel=1e-3)

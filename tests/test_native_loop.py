@@ -15,9 +15,9 @@ from torchrl_residual import geometry as geo
 from torchrl_residual.envs import UbongoEnvConfig, UbongoInsertion, native
 from torchrl_residual.envs import panda as P
 from torchrl_residual.envs.controller import CartesianImpedanceController, ImpedanceGains
+from torchrl_residual.envs.environment import UbongoEnvironment
 from torchrl_residual.envs.kinematics import solve_ik
 from torchrl_residual.envs.scene import build_arena
-from torchrl_residual.envs.task import UbongoEnvironment
 
 needs_native = pytest.mark.skipif(
     not native.native_available(), reason=f"no native loop: {native.build_error()}"

@@ -10,9 +10,13 @@ import pytest
 import torch
 from dm_control import mjcf
 
+from torchrl_residual.demos import GOAL_POSE as _GOAL
 from torchrl_residual.demos import StartRegion
 from torchrl_residual.envs import kinematics, panda
-from torchrl_residual.envs.scene import GOAL_POSE, SceneConfig, build_arena
+from torchrl_residual.envs.poses import pose_mul as _pose_mul
+from torchrl_residual.envs.scene import SceneConfig, build_arena
+
+GOAL_POSE = _GOAL.numpy()  # [7] the inserted pose of I in T
 
 
 @pytest.fixture(scope="module")
@@ -42,12 +46,6 @@ def _rotation_angle(r1: np.ndarray, r2: np.ndarray) -> float:
     skew = r1.T @ r2 - r2.T @ r1
     s = np.linalg.norm([skew[2, 1], skew[0, 2], skew[1, 0]]) / 2.0
     return float(np.arctan2(s, c))
-
-
-def _pose_mul(a, b):
-    p, q = np.empty(3), np.empty(4)
-    mujoco.mju_mulPose(p, q, a[:3], a[3:], b[:3], b[3:])
-    return np.concatenate([p, q])
 
 
 @pytest.mark.parametrize("frame, site", [("flange", panda.FLANGE_SITE), ("tcp", panda.TCP_SITE)])

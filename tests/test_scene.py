@@ -7,14 +7,12 @@ import numpy as np
 import pytest
 from dm_control import mjcf
 
+from torchrl_residual.demos import GOAL_POSE as _GOAL
 from torchrl_residual.envs import kinematics, panda, scene
-from torchrl_residual.envs.scene import GOAL_POSE, POLYCUBES, SceneConfig, build_arena
+from torchrl_residual.envs.poses import pose_mul as _pose_mul
+from torchrl_residual.envs.scene import POLYCUBES, SceneConfig, build_arena
 
-
-def _pose_mul(a, b):
-    p, q = np.empty(3), np.empty(4)
-    mujoco.mju_mulPose(p, q, a[:3], a[3:], b[:3], b[3:])
-    return np.concatenate([p, q])
+GOAL_POSE = _GOAL.numpy()  # [7] the inserted pose of I in T
 
 
 class _World:

@@ -1,8 +1,8 @@
 """Configuration of the simulated Ubongo insertion task (paper Sec. IV-A), one validated frozen dataclass.
 
-:class:`UbongoEnvConfig` gathers everything the env needs: the scene (:class:`~torchrl_residual.envs.scene.
-SceneConfig`), the impedance gains and the unmodelled effects of the controller
-(:mod:`torchrl_residual.envs.controller`), the reward weights, the start region of the red shape
+:class:`UbongoEnvConfig` gathers everything the env needs: the scene (:class:`~torchrl_residual.envs.layout.
+SceneConfig`), the impedance gains and the unmodelled effects
+(:mod:`torchrl_residual.envs.gains`), the reward weights, the start region of the red shape
 (:class:`~torchrl_residual.demos.StartRegion`), the workspace box bounding the commanded end-effector position
 and the episode timing. ``UbongoEnvConfig.from_dict(d)`` builds it from a plain (Hydra) dict, nested by
 section; unknown keys and invalid values raise ``ValueError`` naming the key.
@@ -17,8 +17,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from torchrl_residual.demos import StartRegion
-from torchrl_residual.envs.controller import LOOPS, ImpedanceGains, UnmodelledEffects
-from torchrl_residual.envs.scene import SceneConfig
+from torchrl_residual.envs.controller import BACKENDS, LOOPS
+from torchrl_residual.envs.gains import ImpedanceGains, UnmodelledEffects
+from torchrl_residual.envs.layout import SceneConfig
 
 __all__ = [
     "WORKSPACE_LOW",
@@ -33,7 +34,7 @@ __all__ = [
 WORKSPACE_LOW = (-0.20, -0.20, 0.0)
 #: Upper corner of that box. The start region (about 15 cm above the goal) plus the grasp offset fits inside.
 WORKSPACE_HIGH = (0.20, 0.20, 0.40)
-JACOBIAN_BACKENDS = ("mujoco", "pytorch_kinematics")
+JACOBIAN_BACKENDS = BACKENDS
 
 
 def _finite(name: str, value: Any) -> float:
@@ -79,7 +80,7 @@ class RewardWeights:
 
     ``r = -w_p sum_i |p_goal,i - p_i| - w_q ||q_goal ⊖ q||`` with positions in metres and the orientation
     error in radians. The paper writes ``w_p = 1``, ``w_q = 50``; with metres the position term is then too
-    weak to learn the insertion (see ``notes/feasibility.md``), so the default ``w_p = 100`` weighs
+    weak to learn the insertion, so the default ``w_p = 100`` weighs
     centimetres like the paper's 50 weighs radians.
     """
 
@@ -161,6 +162,18 @@ class UbongoEnvConfig:
 
     Raises:
         ValueError: naming the key, for any invalid value.
+
+    Examples:
+        >>> from torchrl_residual.envs import UbongoEnvConfig
+        >>> cfg = UbongoEnvConfig.from_dict({"gains": "high", "reward": {"w_p": 10.0}})
+        >>> cfg.gains.translational_stiffness, cfg.reward.w_p, cfg.reward.w_q
+        ((2000.0, 2000.0, 2000.0), 10.0, 50.0)
+        >>> cfg.replace(scene={"friction": 0.7}).scene.friction
+        0.7
+        >>> UbongoEnvConfig(max_steps=0)
+        Traceback (most recent call last):
+        ...
+        ValueError: max_steps: expected a positive integer, got 0
     """
 
     scene: SceneConfig = field(default_factory=SceneConfig)

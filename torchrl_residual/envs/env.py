@@ -1,8 +1,8 @@
 """TorchRL env of the simulated Ubongo insertion (paper Sec. IV-A), wrapping the composer task intact.
 
 :class:`UbongoEnv` is an :class:`~torchrl.envs.EnvBase` around a ``dm_control.composer.Environment``
-(:class:`~torchrl_residual.envs.task.UbongoEnvironment`: the 100 controller ticks of a step in one native
-call) running :class:`~torchrl_residual.envs.task.UbongoInsertion`. It casts dm_control's float64 to
+(:class:`~torchrl_residual.envs.environment.UbongoEnvironment`: the 100 controller ticks of a step in one
+native call) running :class:`~torchrl_residual.envs.task.UbongoInsertion`. It casts dm_control's float64 to
 float32 for the agent (actions back to float64 for the physics), maps the episode end to TorchRL's flags
 (success -> ``terminated``; the step limit or a physics blow-up -> ``truncated``, the latter with
 ``unstable=True``) and seeds composer's random state. Keys (docs/design.md): ``ee_pose``, ``interest_pose``
@@ -15,22 +15,18 @@ float32 for the agent (actions back to float64 for the physics), maps the episod
 
 from __future__ import annotations
 
-import os
+from typing import Any
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before dm_control's first import: headless rendering
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
 
-from typing import Any  # noqa: E402
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from tensordict import TensorDict, TensorDictBase  # noqa: E402
-from torchrl.data import Bounded, Categorical, Composite, Unbounded  # noqa: E402
-from torchrl.envs import EnvBase  # noqa: E402
-
-from torchrl_residual.demos import GOAL_POSE, StartRegion  # noqa: E402
-from torchrl_residual.envs.config import UbongoEnvConfig  # noqa: E402
-from torchrl_residual.envs.task import UbongoEnvironment, UbongoInsertion  # noqa: E402
+from torchrl_residual.demos import GOAL_POSE, StartRegion
+from torchrl_residual.envs.config import UbongoEnvConfig
+from torchrl_residual.envs.environment import UbongoEnvironment
+from torchrl_residual.envs.task import UbongoInsertion
 
 __all__ = ["UbongoEnv", "make_env", "DEFAULT_RENDER_KWARGS"]
 
@@ -52,6 +48,19 @@ class UbongoEnv(EnvBase):
         goal_pose: the inserted pose of I in T (float32 ``[7]``, the identity).
         start_region: the :class:`StartRegion` the red shape starts in.
         task: the composer task; ``composer_env``: the composer environment.
+
+    Examples:
+        >>> from torchrl.envs import SerialEnv
+        >>> from torchrl_residual.envs import UbongoEnv, UbongoEnvConfig
+        >>> env = UbongoEnv(UbongoEnvConfig(gains="high"))
+        >>> env.set_seed(0)
+        0
+        >>> td = env.rollout(2)
+        >>> td["next", "reward"].shape, td["next", "success"].dtype
+        (torch.Size([2, 1]), torch.bool)
+        >>> batched = SerialEnv(2, UbongoEnv)
+        >>> batched.reset()["ee_pose"].shape
+        torch.Size([2, 7])
     """
 
     def __init__(
@@ -61,9 +70,7 @@ class UbongoEnv(EnvBase):
         from_pixels: bool = False,
         render_kwargs: dict[str, Any] | None = None,
         device: torch.device | str | None = None,
-        privileged: bool = False,
     ):
-        self.privileged = bool(privileged)
         config = config if config is not None else UbongoEnvConfig()
         if not isinstance(config, UbongoEnvConfig):
             raise ValueError(f"config: expected an UbongoEnvConfig, got {type(config).__name__}")
@@ -103,8 +110,6 @@ class UbongoEnv(EnvBase):
             "success": flag.clone(),
             "unstable": flag.clone(),
         }
-        if self.privileged:  # simulator state hidden from the paper's observation (for an asymmetric critic)
-            obs["privileged_state"] = Unbounded(shape=(21,), dtype=torch.float32, device=self.device)
         if self.from_pixels:
             h, w = int(self.render_kwargs["height"]), int(self.render_kwargs["width"])
             obs["pixels"] = Bounded(0, 255, shape=(h, w, 3), dtype=torch.uint8, device=self.device)
@@ -145,9 +150,6 @@ class UbongoEnv(EnvBase):
             "success": torch.tensor([task.success]),
             "unstable": torch.tensor([task.unstable]),
         }
-        if self.privileged:
-            state = task.privileged_state(self.physics)
-            out["privileged_state"] = torch.as_tensor(state, dtype=torch.float32)
         if self.from_pixels:
             out["pixels"] = self.render()
         return out
@@ -222,7 +224,7 @@ def make_env(
         >>> td["next", "ee_pose"].shape
         torch.Size([3, 7])
     """
-    env_kwargs = {k: overrides.pop(k) for k in ("render_kwargs", "device", "privileged") if k in overrides}
+    env_kwargs = {k: overrides.pop(k) for k in ("render_kwargs", "device") if k in overrides}
     if config is None:
         config = UbongoEnvConfig()
     elif isinstance(config, dict):

@@ -17,15 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+import torch
 
-import torch  # noqa: E402
-
-from torchrl_residual import geometry as geo  # noqa: E402
+from torchrl_residual import geometry as geo
+from torchrl_residual.envs import headless_rendering
 
 __all__ = ["NominalPlanner", "run_nominal_check", "main"]
 
@@ -196,4 +194,5 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    headless_rendering()
     main()

@@ -14,11 +14,11 @@ from __future__ import annotations
 
 import os
 
-import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 
-from torchrl_residual.envs import scene as _scene
+from torchrl_residual.envs.layout import RGBA, SceneConfig, geom_friction, polycube_boxes
+from torchrl_residual.envs.poses import pose_inv, pose_mul, site_pose
 
 __all__ = [
     "MODEL_XML",
@@ -86,7 +86,7 @@ GRASP_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
 HOME_QPOS = np.array([0.0332, 0.0731, 0.0324, -2.2193, -0.0032, 2.2924, 0.8530])
 
 
-def grasp_pose_from_config(config: _scene.SceneConfig) -> np.ndarray:
+def grasp_pose_from_config(config: SceneConfig) -> np.ndarray:
     """The designed grasp ``X_IE`` ``[7]``: TCP ``grasp_height`` above the centre of the grasped cube's top
     face."""
     i, j, k = config.grasp_cell
@@ -95,23 +95,14 @@ def grasp_pose_from_config(config: _scene.SceneConfig) -> np.ndarray:
     return np.concatenate([pos, GRASP_QUAT])
 
 
-def _pose_inverse(pose: np.ndarray) -> np.ndarray:
-    pos, quat = np.empty(3), np.empty(4)
-    mujoco.mju_negPose(pos, quat, pose[:3], pose[3:])
-    return np.concatenate([pos, quat])
-
-
-def _pose_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    pos, quat = np.empty(3), np.empty(4)
-    mujoco.mju_mulPose(pos, quat, a[:3], a[3:], b[:3], b[3:])
-    return np.concatenate([pos, quat])
-
-
 class Panda(composer.Entity):
     """Panda arm (7 torque ``motor`` actuators), Franka Hand with closed fingers, red shape as a child body.
 
     Args:
         config: the scene configuration (red shape, its mass, cube size, friction, grasp height).
+        frictionloss_scale: the arm joints' ``frictionloss`` is the MJCF value times this (0: none);
+            :func:`~torchrl_residual.envs.scene.build_arena` passes
+            :attr:`~torchrl_residual.envs.gains.UnmodelledEffects.frictionloss_scale`.
 
     The red shape body :data:`RED_SHAPE_BODY` carries the interest site :data:`INTEREST_SITE` = frame I
     (origin at the centre of the bottom face of its reference cube). Its cubes are box geoms with masses
@@ -119,13 +110,18 @@ class Panda(composer.Entity):
     (parent body).
     """
 
-    def _build(self, config: _scene.SceneConfig | None = None) -> None:
-        self._config = config = config or _scene.SceneConfig()
+    def _build(self, config: SceneConfig | None = None, frictionloss_scale: float = 1.0) -> None:
+        self._config = config = config or SceneConfig()
         root = mjcf.from_path(MODEL_XML)
         self._mjcf_root = root
+        if not (isinstance(frictionloss_scale, (int, float)) and 0.0 <= frictionloss_scale < float("inf")):
+            raise ValueError(f"frictionloss_scale: expected a finite number >= 0, got {frictionloss_scale!r}")
+        for name in JOINT_NAMES:
+            joint = root.find("joint", name)
+            joint.frictionloss = joint.frictionloss * frictionloss_scale
         mu = config.friction
         for geom in root.find_all("geom"):
-            geom.friction = (mu, 0.005, 0.0001)
+            geom.friction = geom_friction(mu)
         # fingers closed on one cube of the red shape
         s = config.cube_size
         for name, sign in (("finger_left", 1.0), ("finger_right", -1.0)):
@@ -139,9 +135,9 @@ class Panda(composer.Entity):
         self._tcp_site = root.find("site", TCP_SITE)
         self._grasp = grasp_pose_from_config(config)  # X_IE
         x_he = np.array([0.0, 0.0, TCP_OFFSET, 1.0, 0.0, 0.0, 0.0])  # TCP in the hand frame
-        x_hi = _pose_mul(x_he, _pose_inverse(self._grasp))  # X_HI = X_HE X_EI
+        x_hi = pose_mul(x_he, pose_inv(self._grasp))  # X_HI = X_HE X_EI
         red = hand.add("body", name=RED_SHAPE_BODY, pos=x_hi[:3], quat=x_hi[3:])
-        boxes = _scene.polycube_boxes(config.red_cells, s)
+        boxes = polycube_boxes(config.red_cells, s)
         volumes = np.array([np.prod(2 * half) for _, half in boxes])
         for n, ((pos, half), vol) in enumerate(zip(boxes, volumes)):
             red.add(
@@ -151,12 +147,12 @@ class Panda(composer.Entity):
                 pos=pos,
                 size=half,
                 mass=config.red_shape_mass * vol / volumes.sum(),
-                rgba=_scene._RGBA["red"],
+                rgba=RGBA["red"],
                 contype=1,
                 conaffinity=1,
                 condim=3,
                 margin=0.0,
-                friction=(mu, 0.005, 0.0001),
+                friction=geom_friction(mu),
             )
         self._interest_site = red.add(
             "site", name=INTEREST_SITE, pos=(0.0, 0.0, 0.0), size=(0.004,), rgba=(1, 1, 0, 1), group=3
@@ -171,7 +167,7 @@ class Panda(composer.Entity):
         return self._mjcf_root
 
     @property
-    def config(self) -> _scene.SceneConfig:
+    def config(self) -> SceneConfig:
         return self._config
 
     @property
@@ -212,7 +208,7 @@ class Panda(composer.Entity):
         The quaternion's sign is canonical: its first component above 1e-9 in magnitude is positive (so the
         default grasp reads exactly :data:`GRASP_QUAT`).
         """
-        pose = _pose_mul(_pose_inverse(self.interest_pose(physics)), self.tcp_pose(physics))
+        pose = pose_mul(pose_inv(self.interest_pose(physics)), self.tcp_pose(physics))
         lead = pose[3:][np.abs(pose[3:]) > 1e-9][0]
         if lead < 0:
             pose[3:] = -pose[3:]
@@ -220,11 +216,11 @@ class Panda(composer.Entity):
 
     def tcp_pose(self, physics) -> np.ndarray:
         """World pose of the TCP ``[7]``."""
-        return _scene._site_pose(physics, self._tcp_site)
+        return site_pose(physics, self._tcp_site)
 
     def interest_pose(self, physics) -> np.ndarray:
         """World pose of the interest frame I ``[7]``."""
-        return _scene._site_pose(physics, self._interest_site)
+        return site_pose(physics, self._interest_site)
 
     def set_joint_positions(self, physics, qpos: np.ndarray) -> None:
         """Write arm joint positions (zero velocities) and recompute kinematics (``mj_forward``)."""

@@ -5,14 +5,15 @@ above its inserted pose in the pocket formed by the blue (target, frame T) and g
 (10 Hz) the action, the desired end-effector (TCP) pose in T, becomes the set-point of the Cartesian impedance
 controller (Sec. III-A), which runs at 1 kHz: in :meth:`UbongoInsertion.before_substep` under a plain
 ``composer.Environment`` (the Python loop, one hook call per tick), or in one native call per policy step
-(:meth:`UbongoInsertion.control_step`) under :class:`UbongoEnvironment`, which the TorchRL env uses. After
+(:meth:`UbongoInsertion.control_step`) under :class:`~torchrl_residual.envs.environment.UbongoEnvironment`,
+which the TorchRL env uses. After
 ``max_steps`` policy steps (100) the episode is truncated; it terminates with success when the red shape is
 within 5 mm and 5 degrees of its inserted pose.
 
 Frames: the controller works in MuJoCo's world frame W; actions and observations are in T, fixed in the world
 (``X_WT`` from the board's ``target_site``). The grasp ``X_IE`` the model holds is the *true* one; the nominal
 and the ``interest_pose`` observation use the *assumed* one, off by the configured grasp error
-(:class:`~torchrl_residual.envs.controller.UnmodelledEffects`); reward and success use the true red shape
+(:class:`~torchrl_residual.envs.gains.UnmodelledEffects`); reward and success use the true red shape
 pose.
 
 Time is counted in policy steps (an integer counter), never in accumulated float seconds.
@@ -23,10 +24,8 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 import torch
-from absl import logging
 from dm_control import composer
 from dm_control.composer.observation import observable
-from dm_control.rl import control
 
 from torchrl_residual import geometry as geo
 from torchrl_residual.demos import GOAL_POSE
@@ -34,37 +33,12 @@ from torchrl_residual.envs.config import UbongoEnvConfig
 from torchrl_residual.envs.controller import CartesianImpedanceController
 from torchrl_residual.envs.kinematics import IKConvergenceError, solve_ik
 from torchrl_residual.envs.panda import HOME_QPOS
+from torchrl_residual.envs.poses import IDENTITY_POSE, pose_inv, pose_mul, site_pose
 from torchrl_residual.envs.scene import build_arena
 
-__all__ = ["UbongoInsertion", "UbongoEnvironment", "pose_reward"]
+__all__ = ["UbongoInsertion", "pose_reward"]
 
 _POSE_DIM = 7
-_IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
-
-
-def _pose_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``X_a X_b`` of two ``[7]`` poses with MuJoCo's C helpers (the per-step path: torch costs ~100x more at
-    batch 1); same convention as :func:`torchrl_residual.geometry.pose_compose`."""
-    out = np.empty(7)
-    mujoco.mju_rotVecQuat(out[:3], b[:3], a[3:])
-    out[:3] += a[:3]
-    mujoco.mju_mulQuat(out[3:], a[3:], b[3:])
-    return out
-
-
-def _pose_inv(a: np.ndarray) -> np.ndarray:
-    """``X_a^{-1}`` of a ``[7]`` pose."""
-    out = np.empty(7)
-    mujoco.mju_negQuat(out[3:], a[3:])
-    mujoco.mju_rotVecQuat(out[:3], -a[:3], out[3:])
-    return out
-
-
-def _angle(q1: np.ndarray, q2: np.ndarray) -> float:
-    """Shortest-path angle between two unit quaternions, ``|q1 ⊖ q2|`` in radians."""
-    v = np.empty(3)
-    mujoco.mju_subQuat(v, q1, q2)
-    return float(np.linalg.norm(v))
 
 
 def pose_reward(
@@ -72,8 +46,20 @@ def pose_reward(
 ) -> torch.Tensor:
     """The paper's dense reward (Sec. IV-A) on the interest object's pose in T, batched ``[*B, 7] -> [*B]``.
 
-    ``r = -w_p sum_i |p_goal,i - p_i| - w_q ||q_goal ⊖ q||`` (positions in metres, the orientation error as a
-    shortest-path axis-angle in radians).
+    .. math::
+
+        r = -w_p \\sum_i |p_{goal,i} - p_i| - w_q \\lVert q_{goal} \\ominus q \\rVert
+
+    with positions in metres and the orientation error a shortest-path axis-angle in radians. The task
+    rewards every step with it, on the red shape's true pose.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_residual.envs import pose_reward
+        >>> goal = torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+        >>> pose = torch.tensor([0.01, -0.02, 0.0, 1.0, 0.0, 0.0, 0.0], dtype=torch.float64)
+        >>> round(float(pose_reward(pose, goal, w_p=100.0, w_q=50.0)), 9)
+        -3.0
     """
     pos_err = (goal_pose[..., :3] - interest_pose_t[..., :3]).abs().sum(-1)  # [*B]
     rot_err = geo.quat_angle(goal_pose[..., 3:], interest_pose_t[..., 3:])  # [*B]
@@ -94,7 +80,7 @@ class UbongoInsertion(composer.Task):
 
     def __init__(self, config: UbongoEnvConfig | None = None):
         self._config = config = config if config is not None else UbongoEnvConfig()
-        self._arena, self._panda, self._board = build_arena(config.scene)
+        self._arena, self._panda, self._board = build_arena(config.scene, config.effects)
         physics_timestep = float(self._arena.mjcf_model.option.timestep or 0.002)
         self.set_timesteps(
             control_timestep=config.physics_steps_per_action * physics_timestep,
@@ -102,18 +88,18 @@ class UbongoInsertion(composer.Task):
         )
         self._low = np.array([*config.workspace.low, -1.0, -1.0, -1.0, -1.0])
         self._high = np.array([*config.workspace.high, 1.0, 1.0, 1.0, 1.0])
-        self._goal = GOAL_POSE.to(torch.float64).numpy().copy()
+        self._goal = GOAL_POSE.clone()  # [7] float64, the inserted pose of I in T
         self._controller: CartesianImpedanceController | None = None
-        self._x_wt = _IDENTITY_POSE.copy()  # world pose of the target frame, set after compile
-        self._x_tw = _IDENTITY_POSE.copy()
-        self._true_grasp = _IDENTITY_POSE.copy()
-        self._assumed_grasp = _IDENTITY_POSE.copy()
-        self._inv_assumed_grasp = _IDENTITY_POSE.copy()
+        self._x_wt = IDENTITY_POSE.copy()  # world pose of the target frame, set after compile
+        self._x_tw = IDENTITY_POSE.copy()
+        self._true_grasp = IDENTITY_POSE.copy()
+        self._assumed_grasp = IDENTITY_POSE.copy()
+        self._inv_assumed_grasp = IDENTITY_POSE.copy()
         self._step_count = 0
         self._success = False
         self._unstable = False
         self._reward = 0.0
-        self._true_interest = _IDENTITY_POSE.copy()
+        self._true_interest = IDENTITY_POSE.copy()
         self._observables = {
             "ee_pose": observable.Generic(self._observe_ee_pose),
             "interest_pose": observable.Generic(self._observe_interest_pose),
@@ -188,34 +174,28 @@ class UbongoInsertion(composer.Task):
         )
 
     # ------------------------------------------------------------------ poses
-    def _site_pose_world(self, physics, site) -> np.ndarray:
-        bound = physics.bind(site)
-        quat = np.empty(4)
-        mujoco.mju_mat2Quat(quat, np.asarray(bound.xmat, dtype=np.float64))
-        return np.concatenate([np.asarray(bound.xpos, dtype=np.float64), quat])
-
-    def _in_target(self, pose_world: np.ndarray) -> torch.Tensor:
-        return _pose_mul(self._x_tw, pose_world)
+    def _in_target(self, pose_world: np.ndarray) -> np.ndarray:
+        return pose_mul(self._x_tw, pose_world)
 
     def _observe_ee_pose(self, physics) -> np.ndarray:
-        return self._in_target(self._site_pose_world(physics, self._panda.tcp_site))
+        return self._in_target(site_pose(physics, self._panda.tcp_site))
 
     def _observe_interest_pose(self, physics) -> np.ndarray:
-        x_te = self._in_target(self._site_pose_world(physics, self._panda.tcp_site))
-        return _pose_mul(x_te, self._inv_assumed_grasp)
+        x_te = self._in_target(site_pose(physics, self._panda.tcp_site))
+        return pose_mul(x_te, self._inv_assumed_grasp)
 
     # ------------------------------------------------------------------ episode
     def after_compile(self, physics, random_state):
         cfg = self._config
         physics.forward()
-        self._x_wt = self._site_pose_world(physics, self._board.target_site)
-        self._x_tw = _pose_inv(self._x_wt)
+        self._x_wt = site_pose(physics, self._board.target_site)
+        self._x_tw = pose_inv(self._x_wt)
         self._hand_force_world = np.empty(3)  # [3], the pull in W (N)
         mujoco.mju_rotVecQuat(self._hand_force_world, np.asarray(cfg.effects.hand_force), self._x_wt[3:])
         self._hand_body = physics.bind(self._panda.mjcf_model.find("body", "hand"))
         self._true_grasp = np.asarray(self._panda.grasp_pose(physics), dtype=np.float64)
         self._assumed_grasp = np.asarray(cfg.effects.assumed_grasp(self._true_grasp), dtype=np.float64)
-        self._inv_assumed_grasp = _pose_inv(self._assumed_grasp)
+        self._inv_assumed_grasp = pose_inv(self._assumed_grasp)
         self._arm_qpos = physics.bind(self._panda.joints).qpos  # view into data.qpos
         self._arm_qvel = physics.bind(self._panda.joints).qvel  # for writing only: reads are not refreshed
         self._arm_dofs = np.asarray(physics.bind(self._panda.joints).dofadr)  # read data.qvel[...] instead
@@ -239,7 +219,7 @@ class UbongoInsertion(composer.Task):
         q = None
         for _ in range(cfg.ik_attempts):
             start = cfg.start_region.sample(1, generator)[0].to(torch.float64).numpy()  # [7] X_TI
-            target = _pose_mul(_pose_mul(self._x_wt, start), self._true_grasp)  # [7] X_WE
+            target = pose_mul(pose_mul(self._x_wt, start), self._true_grasp)  # [7] X_WE
             try:
                 q = solve_ik(physics, target, home)
                 break
@@ -253,7 +233,7 @@ class UbongoInsertion(composer.Task):
         self._arm_qvel[:] = 0.0
         self._hand_body.xfrc_applied[:3] = self._hand_force_world  # the unmodelled pull (reset zeroes it)
         physics.forward()
-        self._controller.reset(q, self._site_pose_world(physics, self._panda.tcp_site))
+        self._controller.reset(q, site_pose(physics, self._panda.tcp_site))
         self._step_count = 0
         self._unstable = False
         self._update_outcome(physics)
@@ -269,7 +249,7 @@ class UbongoInsertion(composer.Task):
         if norm < 1e-9:
             raise ValueError("action: the quaternion part has zero norm")
         pose_t = np.concatenate([np.clip(a[:3], self._low[:3], self._high[:3]), a[3:] / norm])
-        self._controller.set_target(_pose_mul(self._x_wt, pose_t))
+        self._controller.set_target(pose_mul(self._x_wt, pose_t))
 
     def before_substep(self, physics, action, random_state):
         """The 1 kHz impedance law: torques to the motors (zero once a blow-up was detected)."""
@@ -310,27 +290,13 @@ class UbongoInsertion(composer.Task):
 
     def _update_outcome(self, physics):
         cfg = self._config
-        interest = self._in_target(self._site_pose_world(physics, self._panda.interest_site))  # [7] true X_TI
+        interest = self._in_target(site_pose(physics, self._panda.interest_site))  # [7] true X_TI
         self._true_interest = interest
-        ang_err = _angle(self._goal[3:], interest[3:])
-        # the paper's reward, as pose_reward (which the tests check this against)
-        self._reward = float(
-            -cfg.reward.w_p * np.abs(self._goal[:3] - interest[:3]).sum() - cfg.reward.w_q * ang_err
-        )
-        pos_err = float(np.linalg.norm(interest[:3] - self._goal[:3]))
+        pose = torch.from_numpy(interest)
+        self._reward = float(pose_reward(pose, self._goal, cfg.reward.w_p, cfg.reward.w_q))
+        pos_err = float(np.linalg.norm(interest[:3] - self._goal[:3].numpy()))
+        ang_err = float(geo.quat_angle(self._goal[3:], pose[3:]))
         self._success = pos_err < cfg.success_position_tol and ang_err < cfg.success_angle_tol
-
-    def privileged_state(self, physics) -> np.ndarray:
-        """``[21]``: arm joint velocities (7), the controller's filtered set-point in T (7), the true interest
-        pose in T (7): the state the paper's 7-D observation does not show (an asymmetric critic's input)."""
-        setpoint = self._controller.setpoint if self._controller is not None else self._x_wt
-        return np.concatenate(
-            [
-                np.array(physics.data.qvel[self._arm_dofs], dtype=np.float64),
-                self._in_target(setpoint),
-                self._true_interest,
-            ]
-        )
 
     @property
     def true_interest_pose(self) -> np.ndarray:
@@ -345,90 +311,3 @@ class UbongoInsertion(composer.Task):
 
     def should_terminate_episode(self, physics) -> bool:
         return self._success or self._unstable or self._step_count >= self._config.max_steps
-
-
-class UbongoEnvironment(composer.Environment):
-    """``composer.Environment`` whose control step runs the controller's loop in one call.
-
-    With the task's controller on the native loop (``controller.loop == "native"``), :meth:`step` does what
-    ``composer.Environment.step`` does (``before_step``, the observation schedule, ``after_step``, reward,
-    discount, termination, a ``PhysicsError`` on a new MuJoCo warning) but replaces the ``n`` Python
-    ``before_substep`` + ``physics.step()`` calls by :meth:`UbongoInsertion.control_step`. It falls back to
-    composer's own step when that would change the semantics: the Python loop, ``legacy_step=False``, any
-    ``before_substep``/``after_substep`` hook of an entity or an extra hook, or an observable sampled inside
-    the control step (only the default schedule, one sample at the end, can skip the intermediate updates).
-    """
-
-    def _native_step_ok(self) -> bool:
-        task = self._task
-        hooks = self._hooks
-        return (
-            isinstance(task, UbongoInsertion)
-            and task.controller is not None
-            and task.controller.loop == "native"
-            and self._legacy_step
-            and not hooks._before_substep.entity_hooks
-            and not hooks._before_substep.extra_hooks
-            and not hooks._after_substep.entity_hooks
-            and not hooks._after_substep.extra_hooks
-        )
-
-    def _intermediate_samples(self, n: int) -> bool:
-        """Whether an enabled observable is scheduled before the last substep of this control step."""
-        updater = self._observation_updater
-        last = updater._step_counter + n - 1
-        return any(e.update_schedule and e.update_schedule[0][0] <= last for e in updater._enabled_list)
-
-    def step(self, action):
-        if self._reset_next_step or not self._native_step_ok():
-            return super().step(action)
-        import dm_env
-
-        physics, proxy = self._physics, self._physics_proxy
-        self._hooks.before_step(proxy, action, self._random_state)
-        updater = self._observation_updater
-        updater.prepare_for_next_control_step()
-        n = self._n_sub_steps
-        physics_is_divergent = False
-        if self._intermediate_samples(n):
-            try:
-                for i in range(n):
-                    self._substep(action)
-                    if i < n - 1:
-                        updater.update()
-            except control.PhysicsError as err:
-                if self._raise_exception_on_physics_error:
-                    raise
-                logging.warning(err)
-                physics_is_divergent = True
-        else:
-            done = 0
-            while done < n:
-                ticks, mask = self._task.control_step(proxy, n - done)
-                done += ticks
-                if mask:
-                    names = [w for i, w in enumerate(mujoco.mjtWarning.__members__) if mask >> i & 1]
-                    message = f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
-                    if not physics._warnings_cause_exception:  # inside suppress_physics_errors: go on
-                        logging.warning(message)
-                        continue
-                    if self._raise_exception_on_physics_error:
-                        updater._step_counter += done - 1
-                        raise control.PhysicsError(message)
-                    logging.warning(message)
-                    physics_is_divergent = True
-                    break
-            updater._step_counter += done - 1  # the n - 1 updates composer makes between substeps
-        self._hooks.after_step(proxy, self._random_state)
-        updater.update()
-        if not physics_is_divergent:
-            reward = self._task.get_reward(proxy)
-            discount = self._task.get_discount(proxy)
-            terminating = self._task.should_terminate_episode(proxy) or physics.time() >= self._time_limit
-        else:
-            reward, discount, terminating = 0.0, 0.0, True
-        obs = updater.get_observation()
-        if not terminating:
-            return dm_env.TimeStep(dm_env.StepType.MID, reward, discount, obs)
-        self._reset_next_step = True
-        return dm_env.TimeStep(dm_env.StepType.LAST, reward, discount, obs)

@@ -1,0 +1,47 @@
+"""NumPy poses ``[x, y, z, qw, qx, qy, qz]`` with MuJoCo's C helpers, for the per-step paths of the env.
+
+The same convention as :mod:`torchrl_residual.geometry` (``X_a X_b`` maps frame b into a's parent), one C
+call per product instead of torch's per-call overhead at batch 1.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+__all__ = ["pose_mul", "pose_inv", "site_pose", "IDENTITY_POSE"]
+
+#: The identity pose ``[0, 0, 0, 1, 0, 0, 0]``.
+IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+
+
+def pose_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``X_a X_b`` of two ``[7]`` poses, ``[7]``.
+
+    Examples:
+        >>> import numpy as np
+        >>> a = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])  # 1 m along x, 180 deg about z
+        >>> pose_mul(a, np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])).round(12).tolist()
+        [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
+    """
+    out = np.empty(7)
+    mujoco.mju_rotVecQuat(out[:3], b[:3], a[3:])
+    out[:3] += a[:3]
+    mujoco.mju_mulQuat(out[3:], a[3:], b[3:])
+    return out
+
+
+def pose_inv(a: np.ndarray) -> np.ndarray:
+    """``X_a^{-1}`` of a ``[7]`` pose, ``[7]``."""
+    out = np.empty(7)
+    mujoco.mju_negQuat(out[3:], a[3:])
+    mujoco.mju_rotVecQuat(out[:3], -a[:3], out[3:])
+    return out
+
+
+def site_pose(physics, site) -> np.ndarray:
+    """World pose ``[7]`` of an MJCF site element in a dm_control ``Physics``."""
+    bound = physics.bind(site)
+    quat = np.empty(4)
+    mujoco.mju_mat2Quat(quat, np.asarray(bound.xmat, dtype=np.float64))
+    return np.concatenate([np.asarray(bound.xpos, dtype=np.float64), quat])
