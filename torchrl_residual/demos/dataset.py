@@ -162,10 +162,10 @@ def read_csv_demonstration(path: str | os.PathLike, name: str | None = None, *, 
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as err:
         raise ValueError(f"{where}: cannot be read ({type(err).__name__}: {err})") from None
-    reader = csv.reader(io.StringIO(text))
     header: list[str] | None = None
-    columns: list[int] = []
+    columns: list[int] = []  # where each of CSV_COLUMNS stands in a row
     rows: list[list[float]] = []
+    reader = csv.reader(io.StringIO(text))
     try:
         for row in reader:
             line = reader.line_num
@@ -173,35 +173,11 @@ def read_csv_demonstration(path: str | os.PathLike, name: str | None = None, *, 
                 continue
             if header is None:
                 header = [cell.strip().lower() for cell in row]
-                if all(_is_number(cell) for cell in header):
-                    raise ValueError(
-                        f"{where}: line {line} holds numbers, but a header naming the columns "
-                        f"{','.join(CSV_COLUMNS)} is required"
-                    )
-                missing = [c for c in CSV_COLUMNS if c not in header]
-                if missing:
-                    raise ValueError(
-                        f"{where}: missing column(s) {', '.join(missing)} (header: {','.join(header)})"
-                    )
-                dupes = sorted({c for c in CSV_COLUMNS if header.count(c) > 1})
-                if dupes:
-                    raise ValueError(
-                        f"{where}: column(s) {', '.join(dupes)} appear more than once in the header"
-                    )
-                columns = [header.index(c) for c in CSV_COLUMNS]
-                continue
-            if len(row) < len(header):
+                columns = _header_columns(header, where, line)
+            elif len(row) < len(header):
                 raise ValueError(f"{where}: line {line} has {len(row)} fields, the header has {len(header)}")
-            values = []
-            for col, j in zip(CSV_COLUMNS, columns):
-                cell = row[j].strip()
-                try:
-                    values.append(float(cell))
-                except ValueError:
-                    raise ValueError(
-                        f"{where}: line {line}, column {col!r}: {cell!r} is not a number"
-                    ) from None
-            rows.append(values)
+            else:
+                rows.append([_number(row[j], where, line, col) for col, j in zip(CSV_COLUMNS, columns)])
     except csv.Error as err:
         raise ValueError(f"{where}: not a readable CSV file ({err})") from None
     if header is None:
@@ -219,6 +195,32 @@ def write_csv_demonstration(demo: Demonstration, path: str | os.PathLike) -> Pat
     data = torch.cat([demo.t[:, None], demo.pose], -1).numpy()  # [H, 8]
     np.savetxt(path, data, delimiter=",", header=",".join(CSV_COLUMNS), comments="", fmt="%.17g")
     return path
+
+
+def _header_columns(header: list[str], where: str, line: int) -> list[int]:
+    """Index of each of ``CSV_COLUMNS`` in a lower-cased header row, or ``ValueError`` naming the problem."""
+    if all(_is_number(cell) for cell in header):
+        raise ValueError(
+            f"{where}: line {line} holds numbers, but a header naming the columns "
+            f"{','.join(CSV_COLUMNS)} is required"
+        )
+    missing = [c for c in CSV_COLUMNS if c not in header]
+    if missing:
+        raise ValueError(f"{where}: missing column(s) {', '.join(missing)} (header: {','.join(header)})")
+    dupes = sorted({c for c in CSV_COLUMNS if header.count(c) > 1})
+    if dupes:
+        raise ValueError(f"{where}: column(s) {', '.join(dupes)} appear more than once in the header")
+    return [header.index(c) for c in CSV_COLUMNS]
+
+
+def _number(cell: str, where: str, line: int, column: str) -> float:
+    """``float(cell)``, or ``ValueError`` naming the line and the column."""
+    try:
+        return float(cell.strip())
+    except ValueError:
+        raise ValueError(
+            f"{where}: line {line}, column {column!r}: {cell.strip()!r} is not a number"
+        ) from None
 
 
 def _is_number(cell: str) -> bool:
