@@ -1,19 +1,21 @@
 """Train the residual policy on the ProMP nominal (paper Sec. IV): ``python train.py adaptation=variance``.
 
 Groups: ``adaptation`` (nominal, always, variance, distance, time, delayed), ``env`` (ubongo, toy),
-``agent`` (sac), ``logger`` (wandb, csv, none); see ``conf/config.yaml``. Multirun:
+``agent`` (sac), ``logger`` (wandb, csv, none); ``python train.py --cfg job`` prints every key. Multirun:
 ``python train.py -m adaptation=nominal,always,variance,distance seed=0,1,2,3,4``. Outputs (metrics.csv,
 summary.json, learning_curves.png, promp.png, final_policy.mp4, checkpoint.pt) go to Hydra's run dir.
 """
 
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before dm_control is imported
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before dm_control is imported
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import hydra  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
+
+import torchrl_residual.training.config  # noqa: E402, F401  (registers the config schemas)
 
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")

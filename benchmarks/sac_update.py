@@ -1,9 +1,9 @@
-"""Benchmark: median time of one SAC update, TorchRL (`torchrl_residual.training.agent`) vs plain PyTorch.
+"""Benchmark: median time of one SAC update, TorchRL (`training.SACLearner`) vs plain PyTorch.
 
 Paper sizes (Sec. IV-A): batch 100, actor and two critics with 2x128 ReLU layers, observation 7 (or 8
 with the phase), residual action 6. Both implementations do the same work per update: the TD(0) target
 from the current actor and the two target critics (no grad), both critic losses, the actor loss on the
-detached critics, the alpha loss, one backward, one Adam step over three parameter groups, Polyak
+detached critics, the alpha loss, one backward, one Adam step, Polyak
 averaging of the target critics. They are timed in the same process, interleaved, on the same batch.
 
     .venv/bin/python benchmarks/sac_update.py [--obs 7] [--updates 200] [--repeats 5]
@@ -23,11 +23,11 @@ from torch import nn
 from torch.func import functional_call
 from torchrl.data import Bounded
 
-from torchrl_residual.training.agent import SACAgent
+from torchrl_residual.training import SACConfig, SACLearner
 
 
 class PlainSAC:
-    """Hand-written SAC v2 update with the same networks, losses and optimiser as :class:`SACAgent`."""
+    """Hand-written SAC v2 update with the same networks, losses and optimiser as :class:`SACLearner`."""
 
     def __init__(
         self, obs_dim: int, act_dim: int, hidden: int = 128, gamma: float = 0.99, tau: float = 0.005
@@ -134,10 +134,7 @@ def main() -> None:
         td["next", "terminated"].squeeze(-1),
     )
     spec = Bounded(-1.0, 1.0, shape=(args.act,))
-    variants = {
-        "torchrl (vmap)": SACAgent.build(args.obs, spec),
-        "torchrl (deactivate_vmap)": SACAgent.build(args.obs, spec, deactivate_vmap=True),
-    }
+    variants = {"torchrl SACLoss": SACLearner(SACConfig(), args.obs, spec, capacity=args.batch)}
     plain = PlainSAC(args.obs, args.act)
     fns = {name: (lambda a=agent: a.update(td)) for name, agent in variants.items()}
     fns["plain pytorch"] = lambda: plain.update(*plain_args)

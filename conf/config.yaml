@@ -1,8 +1,9 @@
-# Residual SAC on the object-centric ProMP nominal (paper Sec. III-E, IV-A).
+# Residual learning on the object-centric ProMP nominal (paper Sec. III-E, IV-A).
 #   python train.py adaptation=variance seed=0
 #   python train.py -m adaptation=nominal,always,variance,distance seed=0,1,2,3,4
-# Every key is checked once at start-up (torchrl_residual.training.config.validate_config).
+# Types, defaults and ranges: torchrl_residual.training.config (TrainConfig), checked once at start-up.
 defaults:
+  - train_schema
   - adaptation: variance   # nominal | always | variance | distance | time | delayed
   - env: ubongo            # ubongo (MuJoCo Panda) | toy (physics-free PoseLagEnv, for smoke tests)
   - agent: sac
@@ -10,10 +11,9 @@ defaults:
   - _self_
 
 seed: 0
-total_frames: 6000          # policy steps of one trial; 100 steps per episode -> about 60 episodes
+total_frames: 6000          # policy steps of one trial; 100 steps per episode -> 60 episodes
 resume: false               # continue from <run dir>/checkpoint.pt (pass hydra.run.dir=<that run's dir>)
 demos: null                 # null: the shipped default set (torchrl_residual.demos.DEFAULT_DEMOS); else a path
-device: cpu
 num_threads: 1              # torch.set_num_threads
 progress: true              # tqdm progress bar
 
@@ -27,19 +27,11 @@ residual:                   # the residual stack (torchrl_residual.transforms), 
   nominal_steps: 80         # policy steps over which the ProMP phase runs 0 -> 1
   cond_std: 0.001           # metres, std of the conditioning on the observed start
   include_phase: true       # observation = ee_pose (7) + phase (1)
-  extra_obs_poses: []       # 7-D poses appended to the observation: nominal_pose and/or env_action (the last command)
-  rate: null                # null: the paper's residual; a number: the action moves a held residual by at most this (IntegratedResidual)
-  pose_delta: false         # append the end-effector's motion over the last step (PoseDelta, 6) to the observation
-  delta_scale: 0.001        # ... seen in units of 1 mm / 1 mrad
-  hold_steps: 1             # the agent decides its residual every k policy steps and holds it (1 = 10 Hz)
-  obs_position_scale: 0.01  # the agent sees (ee_pose - ee goal pose) / scale: positions in cm (or [sx, sy, sz]) ...
-  obs_orientation_scale: 0.01  # ... and quaternion components in units of ~1.15 degrees (lateral and angles of
-                               # order 1, z from about 17 to 0; [0.03,0.03,0.1] / 0.05 give unit-order inputs)
+  obs_position_scale: 0.01  # the agent sees (ee_pose - ee goal pose) / scale: positions in cm ...
+  obs_orientation_scale: 0.01  # ... and quaternion components in units of about 1.15 degrees
 
 collector:
-  frames_per_batch: 50      # frames collected between update phases
-  init_random_frames: 100   # uniform random residuals before the first update (paper: 100)
-  utd_ratio: 1.0            # updates per collected frame
+  frames_per_batch: 50      # frames collected between learning phases
 
 eval:
   every_frames: 500         # evaluate the deterministic policy every N frames (and at 0 and at the end)
@@ -59,3 +51,20 @@ hydra:
     subdir: ${adaptation.name}_seed${seed}
   job:
     chdir: false
+  help:
+    app_name: train.py
+    template: |-
+      python train.py [group=option ...] [key=value ...]: residual learning on the ProMP nominal (paper Sec. IV).
+
+      == Groups ==
+      $APP_CONFIG_GROUPS
+      == Examples ==
+      python train.py adaptation=variance seed=1        the paper's variance-based adaptation
+      python train.py adaptation=nominal                 the nominal alone, same evaluation
+      python train.py env=toy total_frames=300           physics-free toy env: a quick check of the loop
+      python train.py resume=true hydra.run.dir=DIR      continue a killed run
+      python train.py -m adaptation=always,variance,distance seed=0,1,2,3,4
+
+      Every key and its value: python train.py --cfg job
+      Types, defaults and ranges: torchrl_residual/training/config.py (TrainConfig, SACConfig)
+      Hydra's own options: python train.py --hydra-help

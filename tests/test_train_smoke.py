@@ -83,22 +83,17 @@ def test_fast_smoke_always_on_toy(tmp_path):
 
 def test_fast_smoke_nominal_evaluates_without_learning(tmp_path):
     summary = train(_toy("nominal", "total_frames=150"), tmp_path)
-    on_disk, rows = _check_outputs(tmp_path, summary, 150)
-    assert on_disk["updates"] == 0 and not (tmp_path / "checkpoint.pt").exists()
-    assert [int(r["frames"]) for r in rows] == [0, 150]
-    assert rows[0]["eval/return"] == rows[-1]["eval/return"]  # no learning: the paper's flat red line
+    on_disk, rows = _check_outputs(tmp_path, summary, 0)  # it collects nothing
+    assert "updates" not in on_disk and on_disk["episodes"] == 0 and not (tmp_path / "checkpoint.pt").exists()
+    assert [int(r["frames"]) for r in rows] == [0]  # one evaluation: the paper's flat red line
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("adaptation", ["nominal", "variance", "distance", "time", "delayed"])
+@pytest.mark.parametrize("adaptation", ["variance", "distance", "time", "delayed"])
 def test_smoke_every_adaptation_on_toy(tmp_path, adaptation):
     summary = train(_toy(adaptation, "total_frames=150"), tmp_path)
     on_disk, rows = _check_outputs(tmp_path, summary, 150)
-    if adaptation == "nominal":
-        assert on_disk["updates"] == 0
-        assert rows[0]["eval/return"] == rows[-1]["eval/return"]  # no learning: a flat line
-    else:
-        assert on_disk["updates"] == 50
+    assert on_disk["updates"] == 50
 
 
 def test_same_seed_same_evaluations(tmp_path):
@@ -169,17 +164,10 @@ def test_train_py_ubongo_tiny_budget(tmp_path, adaptation):
     assert 1 <= summary["eval/steps_to_success"] <= 100
 
 
-if __name__ == "__main__":
-    pytest.main([__file__, "-q"])
-
-
 def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
-    from torchrl_residual.training.scripted import main
+    from torchrl_residual.diagnostics.scripted import main
 
-    # a held residual (evaluated through HeldResidual, as the run's own evaluation) and enough updates that
-    # the held and the unheld actor differ
-    cfg = _toy("always", "total_frames=600", "checkpoint.every_frames=300", "residual.hold_steps=2")
-    summary = train(cfg, tmp_path)
+    summary = train(_toy("always", "total_frames=600", "checkpoint.every_frames=300"), tmp_path)
     # the default run logs to W&B: its logger keys must not break the re-evaluation (which logs nothing)
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     on_disk["config"]["logger"] = {"backend": "wandb", "mode": "offline", "project": "torchrl-residual"}
@@ -188,8 +176,14 @@ def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
     assert out["eval/success_rate"] == pytest.approx(summary["eval/success_rate"])
     assert out["eval/return"] == pytest.approx(summary["eval/return"], abs=1e-4)  # printed to 4 decimals
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == out
-    with pytest.raises(ValueError, match="summary.json"):
+    with pytest.raises(SystemExit):  # an argparse error naming the missing file, not a traceback
         main(["--policy", "checkpoint", "--run", str(tmp_path / "missing"), "--episodes", "1"])
+    assert "summary.json" in capsys.readouterr().err
     (tmp_path / "checkpoint.pt").unlink()
-    with pytest.raises(ValueError, match="checkpoint.pt"):
+    with pytest.raises(SystemExit):
         main(["--policy", "checkpoint", "--run", str(tmp_path), "--episodes", "1"])
+    assert "checkpoint.pt" in capsys.readouterr().err
+
+
+if __name__ == "__main__":
+    pytest.main([__file__, "-q"])

@@ -1,4 +1,4 @@
-"""Unit tests of torchrl_residual.training: agent, update, replay, checkpoints, config validation."""
+"""Unit tests of torchrl_residual.training: SAC learner, replay, checkpoints, typed config."""
 
 from __future__ import annotations
 
@@ -18,9 +18,11 @@ from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_residual.training import (
-    SACAgent,
+    SACConfig,
+    SACLearner,
     load_checkpoint,
     make_replay_buffer,
+    make_sac_modules,
     save_checkpoint,
     validate_config,
 )
@@ -38,7 +40,17 @@ def _cfg(*overrides):
         return compose("config", overrides=list(overrides))
 
 
-def _batch(n=100, obs=7, seed=0):
+def _toy_env(*overrides):
+    cfg = validate_config(_cfg("env=toy", "residual.nominal_steps=15", *overrides))
+    return cfg, make_training_env(cfg, fit_nominal(cfg), seed=0)
+
+
+def _learner(seed=0, **agent):
+    torch.manual_seed(seed)
+    return SACLearner(SACConfig(**agent), 8, SPEC, capacity=1000)
+
+
+def _batch(n=100, obs=8, seed=0):
     g = torch.Generator().manual_seed(seed)
     return TensorDict(
         {
@@ -57,39 +69,44 @@ def _batch(n=100, obs=7, seed=0):
 
 def test_initial_residual_mean_is_near_zero():
     torch.manual_seed(0)
-    agent = SACAgent.build(7, SPEC)
+    actor, _ = make_sac_modules(SACConfig(), 7, SPEC)
     td = TensorDict({"observation": torch.randn(256, 7) * 0.2}, [256])
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        action = agent.actor(td)["action"]
+        action = actor(td)["action"]
     assert action.shape == (256, 6)
     assert action.abs().max() < 0.01  # the residual starts at the nominal
     assert torch.allclose(td["scale"], torch.ones(()), atol=0.02)  # initial std 1 before the tanh
     with torch.no_grad(), set_exploration_type(ExplorationType.RANDOM):
-        sampled = agent.actor(td.clone())["action"]
+        sampled = actor(td.clone())["action"]
     assert sampled.std() > 0.3 and sampled.abs().max() <= 1.0  # exploration noise, inside the box
 
 
 def test_network_sizes_match_the_paper():
-    agent = SACAgent.build(8, SPEC)
-    actor_linear = [m for m in agent.actor.modules() if isinstance(m, torch.nn.Linear)]
+    learner = _learner()
+    actor_linear = [m for m in learner.actor.modules() if isinstance(m, torch.nn.Linear)]
     assert [(m.in_features, m.out_features) for m in actor_linear] == [(8, 128), (128, 128), (128, 12)]
-    q_linear = [m for m in agent.qvalue.modules() if isinstance(m, torch.nn.Linear)]
+    q_linear = [m for m in learner.qvalue.modules() if isinstance(m, torch.nn.Linear)]
     assert [(m.in_features, m.out_features) for m in q_linear] == [(14, 128), (128, 128), (128, 1)]
-    assert agent.loss.num_qvalue_nets == 2
-    assert float(agent.loss.target_entropy) == -6.0
-    assert [g["lr"] for g in agent.optimizer.param_groups] == [3e-4, 3e-4, 3e-4]
-    assert float(agent.loss.value_estimator.gamma) == pytest.approx(0.99)
+    assert learner.loss.num_qvalue_nets == 2
+    assert float(learner.loss.target_entropy) == -6.0
+    assert [g["lr"] for g in learner.optimizer.param_groups] == [3e-4]
+    assert float(learner.loss.value_estimator.gamma) == pytest.approx(0.99)
+    # one Adam over actor, both critics and log alpha; the target critics are not optimised
+    optimised = {id(p) for g in learner.optimizer.param_groups for p in g["params"]}
+    assert id(learner.loss.log_alpha) in optimised
+    targets = learner.loss.target_qvalue_network_params.flatten_keys().values()
+    assert not any(id(t) in optimised for t in targets)
+    assert len(optimised) == 6 + 6 + 1  # weights and biases of 3 actor layers, of 3 critic layers (both
+    # critics stacked in one tensor per leaf), log alpha
 
 
 def test_one_update_changes_parameters_and_losses_are_finite():
-    torch.manual_seed(0)
-    agent = SACAgent.build(7, SPEC)
-    before = agent.loss.state_dict()
-    before = {k: v.clone() for k, v in before.items() if isinstance(v, torch.Tensor)}
-    out = agent.update(_batch())
+    learner = _learner()
+    before = {k: v.clone() for k, v in learner.loss.state_dict().items() if isinstance(v, torch.Tensor)}
+    out = learner.update(_batch())
     for key in ("loss_actor", "loss_qvalue", "loss_alpha", "alpha", "entropy"):
         assert torch.isfinite(out[key]), key
-    after = agent.loss.state_dict()
+    after = learner.loss.state_dict()
     changed = {k for k, v in before.items() if not torch.equal(v, after[k])}
     assert any(k.startswith("actor_network_params") for k in changed)
     assert any(k.startswith("qvalue_network_params") for k in changed)
@@ -102,38 +119,32 @@ def test_one_update_changes_parameters_and_losses_are_finite():
     assert torch.allclose(after[k_tgt], expected, atol=1e-7)
 
 
-def test_agent_rejects_bad_inputs():
-    with pytest.raises(ValueError, match="observation"):
-        SACAgent.build(0, SPEC)
+def test_learn_waits_for_the_random_frames_then_updates_once_per_new_frame():
+    learner = _learner(init_random_frames=100, batch_size=20)
+    assert learner.learn(_batch(60), frames=60) == {} and learner.updates == 0  # still random frames
+    metrics = learner.learn(_batch(60, seed=1), frames=120)  # 20 frames past the first 100
+    assert learner.updates == 20 and metrics["updates"] == 20.0
+    learner.learn(_batch(50, seed=2), frames=170)
+    assert learner.updates == 70 and len(learner.replay) == 170
+
+
+def test_sac_modules_reject_a_batched_action_spec():
     with pytest.raises(ValueError, match="action_spec"):
-        SACAgent.build(7, Bounded(-1.0, 1.0, shape=(2, 6)))
-    with pytest.raises(ValueError, match="lr_actor"):
-        SACAgent.build(7, SPEC, lr_actor=0.0)
-    with pytest.raises(ValueError, match="gamma"):
-        SACAgent.build(7, SPEC, gamma=1.0)
-    with pytest.raises(ValueError, match="target_entropy"):
-        SACAgent.build(7, SPEC, target_entropy=float("nan"))
+        make_sac_modules(SACConfig(), 7, Bounded(-1.0, 1.0, shape=(2, 6)))
 
 
 def test_target_entropy_auto_is_minus_the_action_dim_and_a_number_overrides_it():
-    auto = SACAgent.build(7, SPEC).loss
-    assert float(auto.target_entropy) == -6.0
-    low = SACAgent.build(7, SPEC, target_entropy=-12).loss
-    assert float(low.target_entropy) == -12.0
-
-
-def _toy_env(*overrides):
-    cfg = validate_config(_cfg("env=toy", "residual.nominal_steps=15", *overrides))
-    return cfg, make_training_env(cfg, fit_nominal(cfg), seed=0)
+    assert float(_learner().loss.target_entropy) == -6.0
+    assert float(_learner(target_entropy=-12).loss.target_entropy) == -12.0
 
 
 def test_replay_buffer_stores_the_6d_residual_not_the_pose():
     torch.manual_seed(0)
     _, env = _toy_env("adaptation=always")
-    agent = SACAgent.build(env.observation_spec["observation"], env.full_action_spec_unbatched["action"])
+    learner = SACLearner(SACConfig(), 8, env.full_action_spec_unbatched["action"], capacity=100)
     collector = Collector(
         env,
-        agent.actor,
+        learner.policy,
         frames_per_batch=30,
         total_frames=30,
         init_random_frames=30,
@@ -166,40 +177,35 @@ def test_replay_buffer_validates_sizes():
 
 
 def test_checkpoint_round_trip_is_exact(tmp_path):
-    torch.manual_seed(0)
-    agent = SACAgent.build(7, SPEC)
-    rb = make_replay_buffer(batch_size=50)
-    rb.extend(_batch(120, seed=1))
-    for _ in range(3):
-        agent.update(rb.sample())
+    learner = _learner(batch_size=50, init_random_frames=0)
+    learner.learn(_batch(120, seed=1), frames=120)  # 120 updates
     np.random.seed(4)
     random.seed(5)
-    state = {"agent": agent.state_dict(), "replay": rb.state_dict(), "rng": rng_state(), "frames": 300}
+    state = {"learner": learner.state_dict(), "rng": rng_state(), "frames": 300}
     path = save_checkpoint(tmp_path / "checkpoint.pt", state)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]  # no temp file left
     # the original run goes on: other RNG draws, one batch, one update
     expected_draws = (np.random.rand(), random.random())
-    batch = rb.sample()
-    expected_out = agent.update(batch)
-    expected_params = {k: v.clone() for k, v in agent.loss.state_dict().items()}
+    batch = learner.replay.sample()
+    expected_out = learner.update(batch)
+    expected_params = {k: v.clone() for k, v in learner.loss.state_dict().items()}
 
-    torch.manual_seed(999)  # a fresh process: different init, different RNG
-    other = SACAgent.build(7, SPEC)
-    other_rb = make_replay_buffer(batch_size=50)
+    other = _learner(seed=999, batch_size=50, init_random_frames=0)  # a fresh process: other init and RNG
     loaded = load_checkpoint(path)
-    other.load_state_dict(loaded["agent"])
-    other_rb.load_state_dict(loaded["replay"])
+    other.load_state_dict(loaded["learner"])
     set_rng_state(loaded["rng"])
-    assert loaded["frames"] == 300
-    sd_saved, sd_loaded = loaded["agent"]["loss"], other.loss.state_dict()
+    assert loaded["frames"] == 300 and other.updates == 120
+    sd_saved, sd_loaded = loaded["learner"]["loss"], other.loss.state_dict()
     assert all(torch.equal(sd_saved[k], sd_loaded[k]) for k in sd_saved)
-    opt_a, opt_b = loaded["agent"]["optimizer"]["state"], other.optimizer.state_dict()["state"]
+    opt_a, opt_b = loaded["learner"]["optimizer"]["state"], other.optimizer.state_dict()["state"]
     assert opt_a.keys() == opt_b.keys() and len(opt_a) > 0
     assert all(torch.equal(opt_a[i][k], opt_b[i][k]) for i in opt_a for k in opt_a[i])
-    assert len(other_rb) == 120 and torch.equal(other_rb[:]["observation"], rb[:]["observation"])
+    assert len(other.replay) == 120 and torch.equal(
+        other.replay[:]["observation"], learner.replay[:]["observation"]
+    )
     # the resumed run continues exactly like the original
     assert (np.random.rand(), random.random()) == expected_draws
-    other_batch = other_rb.sample()
+    other_batch = other.replay.sample()
     assert torch.equal(other_batch["observation"], batch["observation"])
     out = other.update(other_batch)
     assert all(torch.equal(out[k], expected_out[k]) for k in expected_out.keys())
@@ -222,23 +228,26 @@ def test_load_checkpoint_rejects_missing_and_foreign_files(tmp_path):
     "override, key",
     [
         ("total_frames=-1", "total_frames"),
-        ("agent.lr_actor=0", "agent.lr_actor"),
-        ("agent.lr_critic=-3e-4", "agent.lr_critic"),
+        ("agent.lr=0", "agent.lr"),
         ("agent.batch_size=0", "agent.batch_size"),
         ("eval.episodes=0", "eval.episodes"),
         ("eval.every_frames=0", "eval.every_frames"),
         ("agent.gamma=1.5", "agent.gamma"),
+        ("agent.hidden=[]", "agent.hidden"),
+        ("agent.hidden=[128,0]", "agent.hidden"),
         ("collector.frames_per_batch=0", "collector.frames_per_batch"),
         ("promp.num_basis=1", "promp.num_basis"),
         ("promp.num_basis=many", "promp.num_basis"),
         ("residual.max_delta_pos=0", "residual.max_delta_pos"),
+        ("residual.max_delta_rot=4", "residual.max_delta_rot"),
         ("checkpoint.every_frames=-5", "checkpoint.every_frames"),
         ("seed=-1", "seed"),
         ("agent.buffer_size=10", "agent.buffer_size"),
         ("logger.mode=sometimes", "logger.mode"),
         ("agent.target_entropy=high", "agent.target_entropy"),
-        ("agent.actor_hidden=[0]", "agent.actor_hidden"),
-        ("agent.actor_hidden=64", "agent.actor_hidden"),
+        ("adaptation.gate.eps=0", "adaptation.gate.eps"),
+        ("+adaptation.gate.bogus=1", "adaptation.gate"),
+        ("env.config.gains=wobbly", "env.config"),
     ],
 )
 def test_config_validation_names_the_key(override, key):
@@ -249,11 +258,35 @@ def test_config_validation_names_the_key(override, key):
 
 def test_default_config_is_valid_and_matches_the_paper():
     cfg = validate_config(_cfg())
-    assert cfg["adaptation"]["name"] == "variance" and cfg["env"]["name"] == "ubongo"
-    assert cfg["total_frames"] == 6000 and cfg["promp"]["num_basis"] == 10
-    assert cfg["agent"]["hidden"] == [128, 128] and cfg["agent"]["batch_size"] == 100
-    assert cfg["collector"]["init_random_frames"] == 100 and cfg["agent"]["gamma"] == 0.99
-    assert cfg["logger"]["backend"] == "wandb" and cfg["logger"]["mode"] == "offline"
+    assert cfg.adaptation.name == "variance" and cfg.env.name == "ubongo"
+    assert cfg.total_frames == 6000 and cfg.promp.num_basis == 10
+    assert cfg.agent == SACConfig()  # the YAML and the dataclass defaults agree
+    assert cfg.agent.hidden == [128, 128] and cfg.agent.batch_size == 100 and cfg.agent.lr == 3e-4
+    assert cfg.agent.init_random_frames == 100 and cfg.agent.gamma == 0.99
+    assert cfg.logger.backend == "wandb" and cfg.logger.mode == "offline"
+
+
+def test_sac_yaml_holds_the_papers_keys_only():
+    from dataclasses import fields
+
+    from omegaconf import OmegaConf
+
+    yaml_keys = set(OmegaConf.load(ROOT / "conf" / "agent" / "sac.yaml").keys()) - {"defaults"}
+    assert yaml_keys == {f.name for f in fields(SACConfig)}
+    assert len(yaml_keys) <= 14
+
+
+def test_a_plain_mapping_takes_the_defaults_and_unknown_keys_are_named():
+    cfg = validate_config({"agent": {"name": "sac", "lr": 1e-3}, "env": {"name": "toy", "video": None}})
+    assert cfg.agent.lr == 1e-3 and cfg.agent.gamma == 0.99 and cfg.eval.episodes == 10
+    assert cfg.adaptation.gate["_target_"].endswith("VarianceGate")
+    assert validate_config(cfg) == cfg  # a TrainConfig round-trips
+    with pytest.raises(ValueError, match=r"^agent\.bogus:"):
+        validate_config({"agent": {"bogus": 1}})
+    with pytest.raises(ValueError, match=r"^agent\.gamma:"):
+        validate_config({"agent": {"gamma": "high"}})
+    with pytest.raises(ValueError, match=r"^agent\.name:"):
+        validate_config({"agent": {"name": "ppo"}})
 
 
 @pytest.mark.parametrize("name", ["nominal", "always", "variance", "distance", "time", "delayed"])
@@ -263,9 +296,9 @@ def test_every_adaptation_instantiates_its_gate(name):
     from torchrl_residual import transforms
 
     cfg = validate_config(_cfg(f"adaptation={name}"))
-    gate = instantiate(cfg["adaptation"]["gate"])
+    gate = instantiate(cfg.adaptation.gate)
     assert isinstance(gate, transforms.Gate)
-    assert cfg["adaptation"]["learn"] is (name != "nominal")
+    assert cfg.adaptation.learn is (name != "nominal")
 
 
 def test_unknown_adaptation_fails_with_hydras_list():
@@ -292,10 +325,6 @@ def test_train_py_help_lists_the_groups():
         assert option in out.stdout
 
 
-if __name__ == "__main__":
-    pytest.main([__file__, "-q"])
-
-
 def test_observation_is_the_pose_relative_to_the_goal_in_scaled_units():
     scales = ("residual.obs_position_scale=0.01", "residual.obs_orientation_scale=0.02")
     _, env = _toy_env("adaptation=always", *scales)
@@ -307,26 +336,5 @@ def test_observation_is_the_pose_relative_to_the_goal_in_scaled_units():
     torch.testing.assert_close(td["observation"][:, 7], td["phase"][:, 0])
 
 
-def test_reward_scale_touches_only_the_stored_reward():
-    """SAC's reward scale: the replay copy is scaled, the collected data (and logged returns) are not."""
-    import torch
-    from tensordict import TensorDict
-
-    from torchrl_residual.training.replay import prepare_for_replay
-
-    data = TensorDict({"action": torch.zeros(4, 6), ("next", "reward"): -torch.ones(4, 1)}, batch_size=[4])
-    stored = prepare_for_replay(data, 6, reward_scale=0.1)
-    assert torch.allclose(stored["next", "reward"], torch.full((4, 1), -0.1))
-    assert torch.equal(data["next", "reward"], -torch.ones(4, 1))  # logged returns keep the paper's reward
-
-
-def test_observation_position_scale_per_axis():
-    _, env = _toy_env("adaptation=always", "residual.obs_position_scale=[0.002,0.004,0.01]")
-    td = env.rollout(3)
-    expected = td["ee_pose"][:, :3] / torch.tensor([0.002, 0.004, 0.01])  # toy goal at the origin
-    torch.testing.assert_close(td["observation"][:, :3], expected)
-    from torchrl_residual.training.config import validate_config
-
-    for bad in ("[0.01,0.01]", "[0.01,0,0.01]", "[a,b,c]"):
-        with pytest.raises(ValueError, match=r"residual\.obs_position_scale"):
-            validate_config(_cfg("env=toy", f"residual.obs_position_scale={bad}"))
+if __name__ == "__main__":
+    pytest.main([__file__, "-q"])

@@ -1,227 +1,332 @@
-"""Validation of the training configuration (``conf/config.yaml``), in one place, at start-up.
+"""The training configuration: one typed dataclass per group, registered in Hydra's ConfigStore.
 
-:func:`validate_config` checks every key the training reads and raises ``ValueError`` naming the key
-(``agent.lr_actor: expected a number > 0, got -1.0``), so a bad override fails before any env is built.
+The dataclasses hold every default, type and range check. Hydra composes ``conf/config.yaml`` on top of
+:class:`TrainConfig` (registered as ``train_schema``), and :func:`validate_config` turns the composed
+config (or a plain dict, e.g. a run's ``summary.json``) into a :class:`TrainConfig`, raising ``ValueError``
+naming the key on the first bad value::
+
+    agent.lr: expected > 0, got 0
+    adaptation.gate.eps: expected > 0, got 0
+
+Ranges are declared once, as field metadata (:func:`bounded`, :func:`one_of`); checks between fields live
+in a ``check`` method of their dataclass. Learners are selected by ``agent.name`` and each has its own
+dataclass in :data:`AGENT_CONFIGS`.
+
+Examples:
+    >>> cfg = validate_config({"agent": {"name": "sac", "lr": 1e-3}})
+    >>> cfg.agent.lr, cfg.agent.gamma, cfg.adaptation.name
+    (0.001, 0.99, 'variance')
+    >>> validate_config({"eval": {"episodes": 0}})
+    Traceback (most recent call last):
+    ...
+    ValueError: eval.episodes: expected >= 1, got 0
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
-from typing import Any
+from dataclasses import dataclass, field
+from typing import Any, Optional
 
+from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
 
-__all__ = ["validate_config", "ENV_NAMES", "LOGGER_BACKENDS"]
-
-ENV_NAMES = ("ubongo", "toy")
-LOGGER_BACKENDS = ("wandb", "csv", "none")
-WANDB_MODES = ("offline", "online", "disabled")
-
-
-def _get(cfg: Mapping, key: str) -> Any:
-    node: Any = cfg
-    for part in key.split("."):
-        if not isinstance(node, Mapping) or part not in node:
-            raise ValueError(f"{key}: missing from the config")
-        node = node[part]
-    return node
-
-
-def _int(cfg, key, low: int | None = None) -> int:
-    v = _get(cfg, key)
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ValueError(f"{key}: expected an integer, got {v!r}")
-    if low is not None and v < low:
-        raise ValueError(f"{key}: expected an integer >= {low}, got {v}")
-    return v
+__all__ = [
+    "TrainConfig",
+    "PrompConfig",
+    "ResidualConfig",
+    "CollectorConfig",
+    "EvalConfig",
+    "CheckpointConfig",
+    "AdaptationConfig",
+    "EnvSelection",
+    "VideoConfig",
+    "LoggerConfig",
+    "SACConfig",
+    "AGENT_CONFIGS",
+    "bounded",
+    "one_of",
+    "validate_config",
+    "to_dict",
+]
 
 
-def _num(
-    cfg,
-    key,
-    low: float | None = None,
-    high: float | None = None,
-    strict_low: bool = False,
-    strict_high: bool = False,
-) -> float:
-    v = _get(cfg, key)
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ValueError(f"{key}: expected a finite number, got {v!r}")
-    if low is not None and (v <= low if strict_low else v < low):
-        raise ValueError(f"{key}: expected a number {'>' if strict_low else '>='} {low}, got {v}")
-    if high is not None and (v >= high if strict_high else v > high):
-        raise ValueError(f"{key}: expected a number {'<' if strict_high else '<='} {high}, got {v}")
-    return float(v)
+def bounded(default: Any, *, gt: float | None = None, ge: float | None = None, lt: float | None = None,
+            le: float | None = None) -> Any:  # fmt: skip
+    """A numeric field with its range: ``gt < value``, ``ge <= value``, ``value < lt``, ``value <= le``."""
+    return field(default=default, metadata={"bounds": (gt, ge, lt, le)})
 
 
-def _bool(cfg, key) -> bool:
-    v = _get(cfg, key)
-    if not isinstance(v, bool):
-        raise ValueError(f"{key}: expected true or false, got {v!r}")
-    return v
+def one_of(default: str, choices: tuple[str, ...]) -> Any:
+    """A string field that must be one of ``choices``."""
+    return field(default=default, metadata={"choices": choices})
 
 
-def _choice(cfg, key, choices) -> str:
-    v = _get(cfg, key)
-    if v not in choices:
-        raise ValueError(f"{key}: expected one of {list(choices)}, got {v!r}")
-    return v
+def _widths(*default: int) -> Any:
+    """A list of positive layer widths."""
+    return field(default_factory=lambda: list(default), metadata={"widths": True})
 
 
-def validate_config(cfg: DictConfig | Mapping) -> dict:
-    """Check the training config; return it resolved as a plain dict.
+@dataclass
+class PrompConfig:
+    """The ProMP over the interest object's position (paper Sec. III-B, IV-A: 10 basis functions).
+
+    ``num_basis="auto"`` picks the count by held-out log-likelihood over ``num_basis_candidates``.
+    """
+
+    num_basis: Any = 10
+    num_basis_candidates: list[int] = field(default_factory=lambda: [4, 6, 8, 10, 12, 15, 20])
+
+    def check(self) -> list[tuple[str, str]]:
+        errors = []
+        nb = self.num_basis
+        if nb != "auto" and (isinstance(nb, bool) or not isinstance(nb, int) or nb < 2):
+            errors.append(("num_basis", f"expected an integer >= 2 or 'auto', got {nb!r}"))
+        cands = self.num_basis_candidates
+        if not cands or any(c < 2 for c in cands):
+            errors.append(
+                ("num_basis_candidates", f"expected a non-empty list of integers >= 2, got {cands}")
+            )
+        return errors
+
+
+@dataclass
+class ResidualConfig:
+    """The residual stack (paper Sec. III-D to III-F) and the agent's observation units.
+
+    The residual is ``[-1, 1]^6`` scaled to ``max_delta_pos`` (metres per axis) and ``max_delta_rot``
+    (radians per axis-angle coordinate). The agent sees ``(ee_pose - ee goal pose) / scale``: positions in
+    units of ``obs_position_scale`` metres, quaternion components in units of ``obs_orientation_scale``.
+    """
+
+    max_delta_pos: float = bounded(0.015, gt=0.0)
+    max_delta_rot: float = bounded(0.122, gt=0.0, lt=math.pi)
+    nominal_steps: int = bounded(80, ge=1)  # policy steps over which the ProMP phase runs 0 -> 1
+    cond_std: float = bounded(0.001, gt=0.0)  # metres, std of the conditioning on the observed start
+    include_phase: bool = True  # observation = ee_pose (7) + phase (1)
+    obs_position_scale: float = bounded(0.01, gt=0.0)
+    obs_orientation_scale: float = bounded(0.01, gt=0.0)
+
+
+@dataclass
+class CollectorConfig:
+    frames_per_batch: int = bounded(50, ge=1)  # frames collected between learning phases
+
+
+@dataclass
+class EvalConfig:
+    """The deterministic policy on ``episodes`` fixed starts (``seed``) every ``every_frames`` frames."""
+
+    every_frames: int = bounded(500, ge=1)
+    episodes: int = bounded(10, ge=1)
+    seed: int = bounded(1000, ge=0)
+    video: bool = True  # MP4 of the final policy on the first eval start
+
+
+@dataclass
+class CheckpointConfig:
+    every_frames: int = bounded(2000, ge=0)  # atomic checkpoint.pt in the run dir; 0 disables
+    keep_replay: bool = True  # store the replay buffer contents in the checkpoint
+
+
+#: The gate of the default adaptation (``conf/adaptation/variance.yaml``).
+DEFAULT_GATE = {"_target_": "torchrl_residual.transforms.VarianceGate", "eps": 0.002}
+
+
+@dataclass
+class AdaptationConfig:
+    """The adaptation strategy: a gate (``_target_`` and its arguments, built by Hydra's ``instantiate``)."""
+
+    name: str = "variance"
+    learn: bool = True  # false: the nominal alone, evaluated only
+    gate: Any = None  # None: DEFAULT_GATE
+
+    def check(self) -> list[tuple[str, str]]:
+        if not self.name:
+            return [("name", "expected a name, got ''")]
+        if not isinstance(self.gate, Mapping) or not isinstance(self.gate.get("_target_"), str):
+            return [("gate", f"expected a mapping with a _target_ class path, got {self.gate!r}")]
+        return []
+
+
+@dataclass
+class VideoConfig:
+    height: int = bounded(240, ge=16)
+    width: int = bounded(320, ge=16)
+
+
+@dataclass
+class EnvSelection:
+    """The base env: ``ubongo`` (the MuJoCo Panda; ``config`` goes to ``UbongoEnvConfig.from_dict``) or
+    ``toy`` (the physics-free ``PoseLagEnv``; ``config`` is its keyword arguments)."""
+
+    name: str = one_of("ubongo", ("ubongo", "toy"))
+    config: dict[str, Any] = field(default_factory=dict)  # keys missing here keep their defaults
+    video: Optional[VideoConfig] = field(default_factory=VideoConfig)  # noqa: UP045 (OmegaConf)
+
+
+@dataclass
+class LoggerConfig:
+    backend: str = one_of("wandb", ("wandb", "csv", "none"))
+    mode: str = one_of("offline", ("offline", "online", "disabled"))  # W&B: offline needs no account
+    project: str = "torchrl-residual"
+
+
+@dataclass
+class SACConfig:
+    """SAC as in the paper (Sec. IV-A): 2 x 128 ReLU actor and critics, learned entropy weight, Adam 3e-4,
+    discount 0.99, batch 100, 100 uniform random frames before the first update, one update per frame."""
+
+    name: str = "sac"
+    hidden: list[int] = _widths(128, 128)
+    gamma: float = bounded(0.99, ge=0.0, lt=1.0)
+    tau: float = bounded(0.005, gt=0.0, le=1.0)  # Polyak factor of the target critics
+    alpha_init: float = bounded(1.0, gt=0.0)
+    lr: float = bounded(3e-4, gt=0.0)  # Adam, actor, critics and entropy weight
+    batch_size: int = bounded(100, ge=1)
+    buffer_size: Optional[int] = None  # noqa: UP045 (OmegaConf); None keeps every transition of the run
+    init_random_frames: int = bounded(100, ge=0)
+    updates_per_frame: float = bounded(1.0, gt=0.0)
+    init_scale: float = bounded(1.0, gt=1e-4)  # the initial policy std before the tanh
+    init_weight: float = bounded(1e-3, ge=0.0)  # last actor layer ~ U(-w, w), zero bias: mean ~ 0
+    target_entropy: Any = "auto"  # "auto" = minus the action dimension, or a number
+
+    def check(self) -> list[tuple[str, str]]:
+        errors = []
+        if self.buffer_size is not None and self.buffer_size < self.batch_size:
+            errors.append(
+                ("buffer_size", f"must be >= agent.batch_size ({self.batch_size}), got {self.buffer_size}")
+            )
+        te = self.target_entropy
+        if te != "auto" and (
+            isinstance(te, bool) or not isinstance(te, (int, float)) or not math.isfinite(te)
+        ):
+            errors.append(("target_entropy", f"expected 'auto' or a number, got {te!r}"))
+        return errors
+
+
+#: The learner configurations by ``agent.name``.
+AGENT_CONFIGS: dict[str, type] = {"sac": SACConfig}
+
+
+@dataclass
+class TrainConfig:
+    """One training run (``python train.py``); the groups are the dataclasses above."""
+
+    seed: int = bounded(0, ge=0)
+    total_frames: int = bounded(6000, ge=0)  # policy steps of one trial; 100 per episode
+    resume: bool = False  # continue from <run dir>/checkpoint.pt
+    demos: Optional[str] = None  # noqa: UP045 (OmegaConf); None: the shipped default demonstrations
+    num_threads: int = bounded(1, ge=1)  # torch.set_num_threads
+    progress: bool = True  # tqdm progress bar
+    promp: PrompConfig = field(default_factory=PrompConfig)
+    residual: ResidualConfig = field(default_factory=ResidualConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+    adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
+    env: EnvSelection = field(default_factory=EnvSelection)
+    agent: Any = field(default_factory=SACConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+
+
+def register_configs() -> None:
+    """Register :class:`TrainConfig` in Hydra's ConfigStore as ``train_schema`` (``conf/config.yaml``'s base).
+
+    The ``agent`` group is typed by :func:`validate_config`, which picks the learner's dataclass by name.
+    """
+    ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+
+
+register_configs()
+
+
+def _range_error(value: Any, bounds: tuple) -> str | None:
+    gt, ge, lt, le = bounds
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"expected a finite number, got {value}"
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return f"expected a number, got {value!r}"
+    for limit, ok, op in ((gt, lambda v, x: v > x, ">"), (ge, lambda v, x: v >= x, ">="),
+                          (lt, lambda v, x: v < x, "<"), (le, lambda v, x: v <= x, "<=")):  # fmt: skip
+        if limit is not None and not ok(value, limit):
+            return f"expected {op} {limit:g}, got {value:g}"
+    return None
+
+
+def _check(node: Any, path: str) -> None:
+    """Raise ``ValueError("<path>.<field>: ...")`` on the first field of ``node`` (and below) out of range."""
+    for f in dataclasses.fields(node):
+        value, key = getattr(node, f.name), f"{path}{f.name}"
+        message = None
+        if "bounds" in f.metadata and value is not None:
+            message = _range_error(value, f.metadata["bounds"])
+        elif "choices" in f.metadata and value not in f.metadata["choices"]:
+            message = f"expected one of {list(f.metadata['choices'])}, got {value!r}"
+        elif f.metadata.get("widths") and (not value or min(value) < 1):
+            message = f"expected a non-empty list of positive integers, got {value}"
+        if message is not None:
+            raise ValueError(f"{key}: {message}")
+        if dataclasses.is_dataclass(value):
+            _check(value, f"{key}.")
+    for name, message in node.check() if hasattr(node, "check") else ():
+        raise ValueError(f"{path}{name}: {message}")
+
+
+def _check_components(cfg: TrainConfig) -> None:
+    """Build what the config names once (the gate, the env config), so that a bad argument fails now."""
+    from hydra.errors import InstantiationException
+    from hydra.utils import instantiate
+
+    try:
+        instantiate(cfg.adaptation.gate)
+    except InstantiationException as err:
+        cause = err.__cause__ if err.__cause__ is not None else err
+        prefix = "adaptation.gate." if isinstance(cause, ValueError) else "adaptation.gate: "
+        raise ValueError(f"{prefix}{cause}") from err
+    if cfg.env.name == "ubongo":
+        from torchrl_residual.envs import UbongoEnvConfig
+
+        try:
+            UbongoEnvConfig.from_dict(cfg.env.config)
+        except ValueError as err:
+            raise ValueError(f"env.config: {err}") from err
+
+
+def validate_config(cfg: DictConfig | Mapping | TrainConfig) -> TrainConfig:
+    """The checked :class:`TrainConfig` of a composed Hydra config or a (partial) plain mapping.
+
+    Missing keys take the dataclasses' defaults; the learner's dataclass is chosen by ``agent.name``.
 
     Raises:
         ValueError: naming the first invalid key and what is wrong with it.
     """
+    if isinstance(cfg, TrainConfig):
+        cfg = to_dict(cfg)
     if isinstance(cfg, DictConfig):
         cfg = OmegaConf.to_container(cfg, resolve=True)
     if not isinstance(cfg, Mapping):
         raise ValueError(f"config: expected a mapping, got {type(cfg).__name__}")
-    cfg = dict(cfg)
-    _int(cfg, "seed", 0)
-    _int(cfg, "total_frames", 0)
-    _bool(cfg, "resume")
-    _bool(cfg, "progress")
-    _int(cfg, "num_threads", 1)
-    _get(cfg, "device")
-    demos = _get(cfg, "demos")
-    if demos is not None and not isinstance(demos, str):
-        raise ValueError(f"demos: expected null or a path, got {demos!r}")
+    agent_name = dict(cfg.get("agent") or {}).get("name", "sac")
+    if agent_name not in AGENT_CONFIGS:
+        raise ValueError(f"agent.name: expected one of {list(AGENT_CONFIGS)}, got {agent_name!r}")
+    schema = OmegaConf.structured(TrainConfig)
+    schema.agent = OmegaConf.structured(AGENT_CONFIGS[agent_name])
+    try:
+        out = OmegaConf.to_object(OmegaConf.merge(schema, cfg))
+    except OmegaConfBaseException as err:
+        key = getattr(err, "full_key", None) or "config"
+        raise ValueError(f"{key}: {str(getattr(err, 'msg', err)).splitlines()[0]}") from None
+    if out.adaptation.gate is None:
+        out.adaptation.gate = dict(DEFAULT_GATE)
+    _check(out, "")
+    _check_components(out)
+    return out
 
-    nb = _get(cfg, "promp.num_basis")
-    if nb != "auto":
-        if isinstance(nb, bool) or not isinstance(nb, int) or nb < 2:
-            raise ValueError(f"promp.num_basis: expected an integer >= 2 or 'auto', got {nb!r}")
-    cands = _get(cfg, "promp.num_basis_candidates")
-    if (
-        not isinstance(cands, list)
-        or not cands
-        or any(isinstance(c, bool) or not isinstance(c, int) or c < 2 for c in cands)
-    ):
-        raise ValueError(
-            f"promp.num_basis_candidates: expected a non-empty list of integers >= 2, got {cands!r}"
-        )
 
-    _num(cfg, "residual.max_delta_pos", 0.0, strict_low=True)
-    _num(cfg, "residual.max_delta_rot", 0.0, math.pi, strict_low=True)
-    _int(cfg, "residual.nominal_steps", 1)
-    _num(cfg, "residual.cond_std", 0.0, strict_low=True)
-    _bool(cfg, "residual.include_phase")
-    _int(cfg, "residual.hold_steps", 1)
-    _bool(cfg, "residual.pose_delta")
-    _num(cfg, "residual.delta_scale", 0.0, strict_low=True)
-    if _get(cfg, "residual.rate") is not None:
-        _num(cfg, "residual.rate", 0.0, 2.0, strict_low=True)
-    extra = _get(cfg, "residual.extra_obs_poses")
-    allowed = ("nominal_pose", "env_action")
-    if (
-        not isinstance(extra, (list, tuple))
-        or any(k not in allowed for k in extra)
-        or len(set(extra)) < len(extra)
-    ):
-        raise ValueError(
-            f"residual.extra_obs_poses: expected distinct keys from {list(allowed)}, got {extra!r}"
-        )
-    pos_scale = _get(cfg, "residual.obs_position_scale")
-    if isinstance(pos_scale, (list, tuple)):  # per axis (x, y, z of T)
-        if len(pos_scale) != 3 or any(
-            isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0 for v in pos_scale
-        ):
-            raise ValueError(
-                f"residual.obs_position_scale: expected a positive number or 3 of them, got {pos_scale!r}"
-            )
-    else:
-        _num(cfg, "residual.obs_position_scale", 0.0, strict_low=True)
-    _num(cfg, "residual.obs_orientation_scale", 0.0, strict_low=True)
-
-    _int(cfg, "collector.frames_per_batch", 1)
-    _int(cfg, "collector.init_random_frames", 0)
-    _num(cfg, "collector.utd_ratio", 0.0, strict_low=True)
-
-    _int(cfg, "eval.every_frames", 1)
-    _int(cfg, "eval.episodes", 1)
-    _int(cfg, "eval.seed", 0)
-    _bool(cfg, "eval.video")
-    _int(cfg, "checkpoint.every_frames", 0)
-    _bool(cfg, "checkpoint.keep_replay")
-
-    name = _get(cfg, "adaptation.name")
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"adaptation.name: expected a name, got {name!r}")
-    _bool(cfg, "adaptation.learn")
-    gate = _get(cfg, "adaptation.gate")
-    if not isinstance(gate, Mapping) or not isinstance(gate.get("_target_"), str):
-        raise ValueError(f"adaptation.gate: expected a mapping with a _target_ class path, got {gate!r}")
-
-    _choice(cfg, "env.name", ENV_NAMES)
-    env_cfg = _get(cfg, "env.config")
-    if env_cfg is not None and not isinstance(env_cfg, Mapping):
-        raise ValueError(f"env.config: expected a mapping, got {env_cfg!r}")
-    video = _get(cfg, "env.video")
-    if video is not None:
-        _int(cfg, "env.video.height", 16)
-        _int(cfg, "env.video.width", 16)
-
-    agent = _get(cfg, "agent")
-    agent = agent if isinstance(agent, Mapping) else {}
-
-    def widths(value) -> bool:  # a list of positive layer widths
-        return isinstance(value, list) and all(
-            isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in value
-        )
-
-    hidden = agent.get("hidden")
-    if not (widths(hidden) and hidden):
-        raise ValueError(f"agent.hidden: expected a non-empty list of positive integers, got {hidden!r}")
-    actor_hidden = agent.get("actor_hidden")
-    if actor_hidden is not None and not widths(actor_hidden):
-        raise ValueError(
-            f"agent.actor_hidden: expected null or a list of positive integers ([] = linear), "
-            f"got {actor_hidden!r}"
-        )
-    _num(cfg, "agent.gamma", 0.0, 1.0, strict_high=True)
-    _num(cfg, "agent.tau", 0.0, 1.0, strict_low=True)
-    _num(cfg, "agent.alpha_init", 0.0, strict_low=True)
-    for key in ("lr_actor", "lr_critic", "lr_alpha"):
-        _num(cfg, f"agent.{key}", 0.0, strict_low=True)
-    _choice(cfg, "agent.loss_function", ("l2", "l1", "smooth_l1"))
-    batch = _int(cfg, "agent.batch_size", 1)
-    buffer = None if _get(cfg, "agent.buffer_size") is None else _int(cfg, "agent.buffer_size", 1)
-    if buffer is not None and buffer < batch:
-        raise ValueError(f"agent.buffer_size: must be >= agent.batch_size ({batch}), got {buffer}")
-    scale_lb = _num(cfg, "agent.scale_lb", 0.0, strict_low=True)
-    _num(cfg, "agent.init_scale", scale_lb, strict_low=True)
-    _num(cfg, "agent.init_weight", 0.0)
-    _num(cfg, "agent.reward_scale", 0.0, strict_low=True)
-    _int(cfg, "agent.critic_burn_in", 0)
-    _bool(cfg, "agent.critic_layer_norm")
-    _choice(cfg, "agent.critic", ("mlp", "dueling"))
-    _num(cfg, "agent.actor_eps", 0.0, strict_low=True)
-    ensemble = _choice(cfg, "agent.ensemble", ("sac", "redq"))
-    nets = _int(cfg, "agent.num_qvalue_nets", 2)
-    if ensemble == "redq":
-        sub = _int(cfg, "agent.sub_sample_len", 1)
-        if sub >= nets:
-            raise ValueError(f"agent.sub_sample_len: must be below agent.num_qvalue_nets ({nets}), got {sub}")
-    if _bool(cfg, "agent.privileged_critic") and _get(cfg, "env.name") != "ubongo":
-        raise ValueError("agent.privileged_critic: only the ubongo env has a privileged_state")
-    if _num(cfg, "agent.potential_shaping", 0.0) > 0 and _get(cfg, "env.name") != "ubongo":
-        raise ValueError("agent.potential_shaping: only the ubongo env has the paper's reward to shape")
-    _num(cfg, "agent.action_penalty", 0.0)
-    _bool(cfg, "agent.gated_only")
-    _int(cfg, "agent.n_steps", 1)
-    _num(cfg, "agent.actor_ema", 0.0, 1.0, strict_high=True)
-    _num(cfg, "agent.noise_correlation", 0.0, 1.0, strict_high=True)
-    _bool(cfg, "agent.state_dependent_noise")
-    if _get(cfg, "agent.target_entropy") != "auto":
-        _num(cfg, "agent.target_entropy")
-
-    backend = _choice(cfg, "logger.backend", LOGGER_BACKENDS)
-    if backend == "wandb":
-        _choice(cfg, "logger.mode", WANDB_MODES)
-        project = _get(cfg, "logger.project")
-        if not isinstance(project, str) or not project:
-            raise ValueError(f"logger.project: expected a project name, got {project!r}")
-    return cfg
+def to_dict(cfg: TrainConfig) -> dict[str, Any]:
+    """The plain nested dict of ``cfg`` (for ``summary.json``, W&B and checkpoints)."""
+    return dataclasses.asdict(cfg)

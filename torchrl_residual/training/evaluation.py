@@ -20,7 +20,10 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["evaluate", "episode_limit", "zero_residual_policy", "episode_metrics"]
+__all__ = ["EVAL_KEYS", "evaluate", "episode_limit", "zero_residual_policy", "episode_metrics"]
+
+#: The metrics of one evaluation (averages over its episodes).
+EVAL_KEYS = ("eval/success_rate", "eval/steps_to_success", "eval/return")
 
 
 def episode_limit(env: EnvBase) -> int:

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from .config import TrainConfig, to_dict
+
 __all__ = [
     "make_logger",
     "MetricsHistory",
@@ -34,7 +36,7 @@ __all__ = [
 log = _pylogging.getLogger("torchrl_residual.training")
 
 
-def make_logger(cfg: Mapping, run_dir: str | os.PathLike, exp_name: str, run_id: str | None = None):
+def make_logger(cfg: TrainConfig, run_dir: str | os.PathLike, exp_name: str, run_id: str | None = None):
     """The configured TorchRL logger, or ``None`` for ``logger.backend=none``.
 
     W&B writes its run under ``<run_dir>/wandb``; ``mode`` ``offline`` sets ``WANDB_MODE=offline`` (no
@@ -43,13 +45,13 @@ def make_logger(cfg: Mapping, run_dir: str | os.PathLike, exp_name: str, run_id:
     """
     from torchrl.record.loggers import get_logger
 
-    backend = cfg["logger"]["backend"]
+    backend = cfg.logger.backend
     run_dir = str(run_dir)
     if backend == "none":
         return None
     if backend == "csv":
         return get_logger("csv", logger_name=os.path.join(run_dir, "logs"), experiment_name=exp_name)
-    mode = cfg["logger"].get("mode", "offline")
+    mode = cfg.logger.mode
     os.environ["WANDB_MODE"] = mode
     os.environ.setdefault("WANDB_SILENT", "true")
     return get_logger(
@@ -58,9 +60,9 @@ def make_logger(cfg: Mapping, run_dir: str | os.PathLike, exp_name: str, run_id:
         experiment_name=exp_name,
         wandb_kwargs={
             "mode": mode,
-            "project": cfg["logger"]["project"],
-            "group": cfg["adaptation"]["name"],
-            "config": cfg,
+            "project": cfg.logger.project,
+            "group": cfg.adaptation.name,
+            "config": to_dict(cfg),
             "log_env_packages": False,
             **({"id": run_id, "resume": "allow"} if run_id else {}),
         },

@@ -12,11 +12,11 @@ is moved by ``delta`` (clipped to ``[-1, 1]``) at step ``t0`` only (*one-step*) 
 For a training run's checkpoint the critic's own prediction of the one-step change,
 ``Q(s, pi(s) + delta e_k) - Q(s, pi(s))`` (mean of its Q networks), is compared with the replayed one.
 
-    python -m torchrl_residual.training.deviations --policy feedback --gains 3 3 --starts 6
-    python -m torchrl_residual.training.deviations --policy checkpoint --run outputs/<date>/<run> --held false
+    python -m torchrl_residual.diagnostics.deviations --policy feedback --gains 3 3 --starts 6
+    python -m torchrl_residual.diagnostics.deviations --policy checkpoint --run outputs/<run> --held false
 
 prints one JSON line (see :func:`summarize`). Start ``i`` is the first episode after seeding the env with
-``eval.seed + i``. Extra arguments are Hydra overrides, as for :mod:`~torchrl_residual.training.scripted`.
+``eval.seed + i``. Extra arguments are Hydra overrides, as for :mod:`~torchrl_residual.diagnostics.scripted`.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ def _replay(env, policy, seed: int, limit: int) -> TensorDictBase:
 
 
 def critic_values(agent, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """``Q(s, a)`` of every Q network of a :class:`~torchrl_residual.training.agent.SACAgent`: ``[C, N]``."""
+    """``Q(s, a)`` of every Q network of a :class:`~torchrl_residual.training.SACLearner`: ``[C, N]``."""
     loss = agent.loss
     td = TensorDict({"observation": observation, "action": action}, [observation.shape[0]])
     values = []
@@ -110,7 +110,7 @@ def replay_deviations(
 
     ``critic(observation [N, D], action [N, A]) -> [C, N]`` (e.g. :func:`critic_values`); ``None`` skips it.
     """
-    from .evaluation import episode_limit
+    from torchrl_residual.training.evaluation import episode_limit
 
     if not delta > 0:
         raise ValueError(f"delta: expected a positive deviation, got {delta}")
@@ -213,14 +213,14 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--held", choices=("true", "false"), default="true", help="also the held deviations")
     args = parser.parse_args(argv)
     cfg, env, policy, agent = setup(args, parser)
-    critic = None if agent is None else (lambda o, a: critic_values(agent, o, a))
+    critic = None if not hasattr(agent, "loss") else (lambda o, a: critic_values(agent, o, a))
     records = replay_deviations(
         env,
         policy,
         range(args.starts),
         args.steps,
-        seed=cfg["eval"]["seed"],
-        gamma=cfg["agent"]["gamma"],
+        seed=cfg.eval.seed,
+        gamma=getattr(cfg.agent, "gamma", 0.99),
         delta=args.delta,
         held=args.held == "true",
         critic=critic,
@@ -232,4 +232,8 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    import os
+
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before dm_control is imported
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     main()

@@ -12,14 +12,15 @@ clipped to ``[-1, 1]``: a deterministic residual of the paper's form that the re
 :func:`constant_residual` holds one action. Both are ``TensorDictModule`` policies for
 :func:`~torchrl_residual.training.evaluation.evaluate`.
 
-    python -m torchrl_residual.training.scripted --policy feedback --gains 3 3 --episodes 30
-    python -m torchrl_residual.training.scripted --policy constant --action 0 0 -0.66 0 0 0
-    python -m torchrl_residual.training.scripted --policy checkpoint --run outputs/<date>/<run>
+    python -m torchrl_residual.diagnostics.scripted --policy feedback --gains 3 3 --episodes 30
+    python -m torchrl_residual.diagnostics.scripted --policy constant --action 0 0 -0.66 0 0 0
+    python -m torchrl_residual.diagnostics.scripted --policy checkpoint --run outputs/<date>/<run>
 
 prints one JSON line (success rate, steps to success, return, and how the episodes ended: see
-:func:`failure_modes`). Extra arguments are Hydra overrides of ``conf/config.yaml``, so the env, gate and
-residual range are the training run's; ``--policy checkpoint`` evaluates the deterministic actor of a
-training run's ``checkpoint.pt`` with the config in its ``summary.json`` (the overrides then apply on top).
+:func:`~torchrl_residual.diagnostics.modes.failure_modes`). Extra arguments are Hydra overrides of
+``conf/config.yaml``, so the env, gate and residual range are the training run's; ``--policy checkpoint``
+evaluates the deterministic policy of a training run's ``checkpoint.pt`` (any learner) with the config in
+its ``summary.json`` (the overrides then apply on top).
 """
 
 from __future__ import annotations
@@ -35,12 +36,14 @@ from torch import nn
 from torchrl.envs import ObservationNorm, TransformedEnv
 
 from torchrl_residual.geometry import quat_difference, quat_normalize
+from torchrl_residual.training.config import TrainConfig
+
+from .modes import failure_modes
 
 __all__ = [
     "feedback_residual",
     "constant_residual",
-    "failure_modes",
-    "checkpoint_agent",
+    "checkpoint_learner",
     "setup",
     "main",
 ]
@@ -100,39 +103,20 @@ def constant_residual(action: Sequence[float]) -> TensorDictModule:
     return TensorDictModule(_Constant(value), in_keys=["observation"], out_keys=["action"])
 
 
-def failure_modes(episodes: list[dict], cube_size: float = 0.035) -> dict[str, int]:
-    """How evaluated episodes ended, from their final interest pose in T (``evaluate``'s per-episode dicts).
-
-    ``success``; ``rim``: not inserted and more than 1.5 cube sizes above the inserted pose, i.e. resting on
-    (or held above) the pocket's walls, the lateral failure; ``stall``: inside the pocket but not inserted
-    (jammed or creeping: too little force or a tilt). Episodes without a final pose are not counted.
-    """
-    modes = {"success": 0, "rim": 0, "stall": 0}
-    for episode in episodes:
-        pose = episode.get("final_interest_pose")
-        if pose is None:
-            continue
-        if episode["success"]:
-            modes["success"] += 1
-        else:
-            modes["rim" if pose[2] > 1.5 * cube_size else "stall"] += 1
-    return modes
-
-
-def checkpoint_agent(run_dir: str, env, cfg: dict):
-    """The trained :class:`~torchrl_residual.training.agent.SACAgent` (actor and critics) of a training run
-    (``<run_dir>/checkpoint.pt``) for the env ``env``."""
-    from .checkpoint import CHECKPOINT_NAME, load_checkpoint
-    from .loop import build_agent
+def checkpoint_learner(run_dir: str, env, cfg: TrainConfig):
+    """The learner of a training run (``<run_dir>/checkpoint.pt``, e.g. a
+    :class:`~torchrl_residual.training.SACLearner` with its critics) for the env ``env``."""
+    from torchrl_residual.training.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from torchrl_residual.training.learners import make_learner
 
     path = os.path.join(run_dir, CHECKPOINT_NAME)
     if not os.path.exists(path):
         raise ValueError(
             f"--run: no {CHECKPOINT_NAME} in {run_dir!r} (train with checkpoint.every_frames > 0)"
         )
-    agent = build_agent(cfg, env)
-    agent.load_state_dict(load_checkpoint(path)["agent"])
-    return agent
+    learner = make_learner(cfg, env)
+    learner.load_state_dict(load_checkpoint(path)["learner"])
+    return learner
 
 
 def _run_config(run_dir: str) -> dict:
@@ -158,44 +142,52 @@ def setup(args: argparse.Namespace, parser: argparse.ArgumentParser):
     """The validated config, the training env (eval seed) and the policy the arguments name.
 
     Returns:
-        ``(cfg, env, policy, agent)``; ``agent`` is the run's SAC agent for ``--policy checkpoint``, else
+        ``(cfg, env, policy, learner)``; ``learner`` is the run's learner for ``--policy checkpoint``, else
         ``None``.
     """
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from .config import validate_config
-    from .envs import fit_nominal, make_training_env
-    from .exploration import HeldResidual
+    from torchrl_residual.training.config import validate_config
+    from torchrl_residual.training.envs import fit_nominal, make_training_env
 
     conf = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
     run, groups = None, []
     if args.policy == "checkpoint":
         if args.run is None:
             parser.error("--policy checkpoint needs --run DIR")
-        run = _run_config(args.run)
-        run.pop("logger", None)  # evaluation logs nothing (a W&B run's keys are not in logger=none)
+        try:
+            run = _run_config(args.run)
+        except ValueError as err:
+            parser.error(str(err))
+        run.pop("logger", None)  # evaluation logs nothing
         groups = [f"adaptation={run['adaptation']['name']}", f"env={run['env']['name']}"]
+        groups.append(f"agent={run['agent']['name']}")
     with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
         cfg = compose("config", overrides=["logger=none", *groups, *([] if run else args.overrides)])
     if run is not None:  # today's defaults, the run's own config, then the overrides (dotted keys)
         cfg = OmegaConf.merge(cfg, OmegaConf.create(run), OmegaConf.from_dotlist(args.overrides))
-    cfg = validate_config(OmegaConf.to_container(cfg, resolve=True))
-    torch.set_num_threads(cfg["num_threads"])
-    env = make_training_env(cfg, fit_nominal(cfg), seed=cfg["eval"]["seed"])
-    agent = None
+    try:
+        cfg = validate_config(cfg)
+    except ValueError as err:
+        parser.error(str(err))
+    torch.set_num_threads(cfg.num_threads)
+    env = make_training_env(cfg, fit_nominal(cfg), seed=cfg.eval.seed)
+    learner = None
     if args.policy == "feedback":
         policy = feedback_residual(env, args.gains)
     elif args.policy == "checkpoint":
-        agent = checkpoint_agent(args.run, env, cfg)
-        policy = HeldResidual(agent.eval_actor, cfg["residual"]["hold_steps"])  # as the run's own evaluation
+        try:
+            learner = checkpoint_learner(args.run, env, cfg)
+        except ValueError as err:
+            parser.error(str(err))
+        policy = learner.eval_policy  # as the run's own evaluation
     else:
         action = args.action if args.policy == "constant" else [0.0] * 6
         if action is None:
             parser.error("--policy constant needs --action (6 numbers)")
         policy = constant_residual(action)
-    return cfg, env, policy, agent
+    return cfg, env, policy, learner
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -203,11 +195,13 @@ def main(argv: list[str] | None = None) -> dict:
     add_policy_arguments(parser)
     parser.add_argument("--episodes", type=int, default=10)
     args = parser.parse_args(argv)
-    from .envs import innermost_env
-    from .evaluation import evaluate
+    if args.episodes < 1:
+        parser.error(f"--episodes: expected >= 1, got {args.episodes}")
+    from torchrl_residual.training.envs import innermost_env
+    from torchrl_residual.training.evaluation import evaluate
 
     cfg, env, policy, _ = setup(args, parser)
-    metrics = evaluate(env, policy, args.episodes, cfg["eval"]["seed"])
+    metrics = evaluate(env, policy, args.episodes, cfg.eval.seed)
     out = {
         "policy": args.policy,
         "gains": list(args.gains) if args.policy == "feedback" else None,
@@ -225,4 +219,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before dm_control is imported
+    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     main()

@@ -1,0 +1,45 @@
+"""The learners the training loop can run, selected by ``agent.name``.
+
+A learner is what the loop needs from a residual learning method:
+
+* ``policy``: the behaviour policy the TorchRL ``Collector`` runs (it explores);
+* ``eval_policy``: the deterministic policy that is evaluated, recorded and checkpointed;
+* ``init_random_frames``: frames of uniform random residuals before the policy acts;
+* ``learn(data, frames) -> metrics``: learn from one collected batch ``[T]`` (``frames`` counts all so far);
+* ``state_dict(keep_replay)`` / ``load_state_dict(state)``: everything needed to continue the run.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase
+
+from .config import TrainConfig
+
+__all__ = ["Learner", "make_learner"]
+
+
+class Learner(Protocol):
+    policy: TensorDictModuleBase
+    eval_policy: TensorDictModuleBase
+    init_random_frames: int
+
+    def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]: ...
+
+    def state_dict(self, keep_replay: bool = True) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
+def make_learner(cfg: TrainConfig, env: EnvBase) -> Learner:
+    """The learner of ``cfg.agent`` for the residual training env ``env``."""
+    from .sac import SACLearner
+
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    action_spec = env.full_action_spec_unbatched["action"]
+    if cfg.agent.name == "sac":
+        return SACLearner(cfg.agent, obs_dim, action_spec, capacity=cfg.total_frames)
+    raise ValueError(f"agent.name: no learner {cfg.agent.name!r}")

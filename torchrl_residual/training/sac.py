@@ -1,0 +1,196 @@
+"""SAC on the residual (paper Sec. III-C, III-E and IV-A): actor, twin critics, ``SACLoss``, the learner.
+
+The residual policy :math:`\\pi_\\theta(a|s)` is a squashed Gaussian over the 6-D residual
+``[delta p, delta r]`` (position and axis-angle, Sec. III-E): one MLP with two hidden layers of
+128 ReLU units computes ``2 * A`` outputs, split by :class:`~tensordict.nn.NormalParamExtractor` into
+the mean and the standard deviation, so both share their features up to the last linear layer, and a
+``TanhNormal`` squashes the sample to the residual bounds. The last layer starts with small weights
+and a zero bias, so the initial residual mean is close to 0 (Sec. IV-B: "we initialize the policy
+neural network to output means close to 0, as is common in RRL").
+
+The Q-functions are the same two-layer 128-unit ReLU MLPs over ``[observation, action]``; TorchRL's
+:class:`~torchrl.objectives.SACLoss` duplicates one into two Q networks with target copies, learns the
+entropy weight alpha, and uses the TD(0) target with ``gamma = 0.99``. Actor, critics and alpha are
+optimised by one Adam at ``3e-4`` (Adam's step is per parameter, so this is the same as three Adams).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded, Composite, TensorSpec
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import SACLoss, SoftUpdate
+
+from .config import SACConfig
+from .replay import make_replay_buffer, prepare_for_replay
+
+__all__ = ["make_sac_modules", "make_loss", "SACLearner"]
+
+#: Lower bound of the policy's standard deviation (before the tanh).
+SCALE_LB = 1e-4
+
+
+def _action_leaf(action_spec: TensorSpec) -> Bounded:
+    if isinstance(action_spec, Composite):
+        action_spec = action_spec["action"]
+    if not isinstance(action_spec, Bounded) or len(action_spec.shape) != 1:
+        raise ValueError(
+            f"action_spec: expected an unbatched Bounded [A] spec (the residual box), got {action_spec}; "
+            "pass env.full_action_spec_unbatched['action']"
+        )
+    return action_spec
+
+
+def make_sac_modules(
+    cfg: SACConfig, obs_dim: int, action_spec: TensorSpec, obs_key: str = "observation"
+) -> tuple[ProbabilisticActor, ValueOperator]:
+    """The residual actor and one Q network (paper Sec. IV-A: ``cfg.hidden`` ReLU layers for both).
+
+    Args:
+        cfg: the SAC config (``hidden``, ``init_scale``, ``init_weight``).
+        obs_dim: the width ``D`` of the policy observation ``[*B, D]``.
+        action_spec: the residual action spec, ``Bounded`` of shape ``[A]`` (the policy side, ``[-1, 1]^6``).
+        obs_key: the observation key read by actor and critic.
+
+    Returns:
+        ``(actor, qvalue)``: a :class:`ProbabilisticActor` writing ``action`` (and ``loc``/``scale``), and a
+        :class:`ValueOperator` reading ``(obs_key, "action")`` and writing ``state_action_value``.
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> actor, qvalue = make_sac_modules(SACConfig(), 8, Bounded(-1.0, 1.0, shape=(6,)))
+        >>> actor.module[0].module[0][-1].out_features  # mean and std of the 6-D residual
+        12
+    """
+    spec = _action_leaf(action_spec)
+    act_dim = spec.shape[-1]
+    actor_mlp = MLP(
+        in_features=obs_dim, out_features=2 * act_dim, num_cells=cfg.hidden, activation_class=nn.ReLU
+    )
+    last = actor_mlp[-1]
+    with torch.no_grad():
+        last.weight.uniform_(-cfg.init_weight, cfg.init_weight)
+        last.bias.zero_()  # zero loc bias: mean ~ 0; zero scale bias: std = init_scale
+    actor_net = nn.Sequential(
+        actor_mlp, NormalParamExtractor(scale_mapping=f"biased_softplus_{cfg.init_scale}", scale_lb=SCALE_LB)
+    )
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=[obs_key], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"],
+        spec=spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": spec.space.low, "high": spec.space.high, "tanh_loc": False},
+        return_log_prob=False,
+    )
+    qvalue = ValueOperator(
+        MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=cfg.hidden, activation_class=nn.ReLU),
+        in_keys=[obs_key, "action"],
+    )
+    return actor, qvalue
+
+
+def make_loss(cfg: SACConfig, actor: ProbabilisticActor, qvalue: ValueOperator) -> tuple[SACLoss, SoftUpdate]:
+    """SAC v2 loss with two Q networks and a learned entropy weight, and its Polyak target update.
+
+    ``cfg.target_entropy`` ``"auto"`` is TorchRL's ``-A`` (``-6`` for the 6-D residual); ``cfg.gamma`` goes
+    to the TD(0) value estimator (Sec. IV-A: ``gamma = 0.99``).
+    """
+    loss = SACLoss(
+        actor_network=actor,
+        qvalue_network=qvalue,
+        num_qvalue_nets=2,
+        loss_function="l2",
+        alpha_init=cfg.alpha_init,
+        fixed_alpha=False,
+        target_entropy=cfg.target_entropy if cfg.target_entropy == "auto" else float(cfg.target_entropy),
+        delay_qvalue=True,
+    )
+    loss.make_value_estimator(gamma=cfg.gamma)
+    return loss, SoftUpdate(loss, tau=cfg.tau)
+
+
+class SACLearner:
+    """The paper's learner: SAC updates from a replay buffer of the collected residual transitions.
+
+    ``learn`` stores each collected batch (the agent's residual under ``action``, never the composed pose;
+    :func:`~torchrl_residual.training.replay.prepare_for_replay`) and, once ``cfg.init_random_frames`` frames
+    are collected, makes ``cfg.updates_per_frame`` SAC updates per new frame: losses, one backward of their
+    sum (they depend on disjoint parameters), one Adam step, the Polyak update of the target critics.
+
+    Args:
+        cfg: the SAC config.
+        obs_dim: the width of the agent's ``observation``.
+        action_spec: the residual action spec (``env.full_action_spec_unbatched["action"]``).
+        capacity: replay capacity when ``cfg.buffer_size`` is ``None`` (the run's frame budget).
+
+    Examples:
+        >>> from torchrl.data import Bounded
+        >>> learner = SACLearner(SACConfig(), 8, Bounded(-1.0, 1.0, shape=(6,)), capacity=6000)
+        >>> learner.init_random_frames, len(learner.replay)
+        (100, 0)
+    """
+
+    def __init__(self, cfg: SACConfig, obs_dim: int, action_spec: TensorSpec, capacity: int):
+        self.cfg = cfg
+        self.action_spec = _action_leaf(action_spec)
+        self.actor, self.qvalue = make_sac_modules(cfg, obs_dim, self.action_spec)
+        self.loss, self.target_updater = make_loss(cfg, self.actor, self.qvalue)
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
+        size = cfg.buffer_size or max(capacity, cfg.batch_size)
+        self.replay = make_replay_buffer(cfg.batch_size, size)
+        self.updates = 0
+
+    @property
+    def policy(self) -> ProbabilisticActor:
+        """The behaviour policy of the collector (a sample of the squashed Gaussian)."""
+        return self.actor
+
+    @property
+    def eval_policy(self) -> ProbabilisticActor:
+        """The deterministic policy (``tanh(loc)`` under ``ExplorationType.DETERMINISTIC``)."""
+        return self.actor
+
+    @property
+    def init_random_frames(self) -> int:
+        return self.cfg.init_random_frames
+
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        """One SAC update on a replay batch; returns the detached losses, ``alpha`` and ``entropy``."""
+        out = self.loss(batch)
+        total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        self.optimizer.step()
+        self.target_updater.step()
+        self.updates += 1
+        return out.detach()
+
+    def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
+        """Store the collected batch ``data [T]`` and update; ``frames`` counts every frame so far."""
+        self.replay.extend(prepare_for_replay(data, self.action_spec.shape[-1]))
+        new = frames - max(frames - data.numel(), self.cfg.init_random_frames)  # frames after the random ones
+        if new <= 0 or len(self.replay) < self.cfg.batch_size:
+            return {}
+        for _ in range(max(1, round(new * self.cfg.updates_per_frame))):
+            out = self.update(self.replay.sample())
+        metrics = {k: float(v) for k, v in out.items() if v.ndim == 0}
+        return {**metrics, "updates": float(self.updates)}
+
+    def state_dict(self, keep_replay: bool = True) -> dict:
+        """Loss module (actor, critics, target critics, log alpha), Adam state, replay, update count."""
+        return {
+            "loss": self.loss.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "replay": self.replay.state_dict() if keep_replay else None,
+            "updates": self.updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if state.get("replay") is not None:
+            self.replay.load_state_dict(state["replay"])
+        self.updates = state["updates"]
