@@ -6,10 +6,9 @@ Groups: ``adaptation`` (nominal, always, variance, distance, time, delayed), ``e
 summary.json, learning_curves.png, promp.png, final_policy.mp4, checkpoint.pt) go to Hydra's run dir.
 """
 
-import os
+from torchrl_residual.envs import headless_rendering
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before dm_control is imported
-os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+headless_rendering()  # before dm_control is imported
 
 import hydra  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402

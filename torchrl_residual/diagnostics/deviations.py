@@ -232,8 +232,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    import os
+    from torchrl_residual.envs import headless_rendering
 
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before dm_control is imported
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    headless_rendering()  # before dm_control is imported
     main()

@@ -219,6 +219,7 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering; before dm_control is imported
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    from torchrl_residual.envs import headless_rendering
+
+    headless_rendering()  # before dm_control is imported
     main()

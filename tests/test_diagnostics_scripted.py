@@ -9,8 +9,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from torchrl_residual.diagnostics.scripted import constant_residual, feedback_residual, main
 from torchrl_residual.geometry import axis_angle_to_quat
-from torchrl_residual.training.scripted import constant_residual, feedback_residual, main
 
 
 def _toy_env():
@@ -52,7 +52,7 @@ def test_cli_evaluates_a_scripted_residual_on_the_training_env(capsys):
 
 
 def test_failure_modes_split_unsuccessful_episodes_by_the_final_height():
-    from torchrl_residual.training.scripted import failure_modes
+    from torchrl_residual.diagnostics import failure_modes
 
     pose = lambda z: [0.001, -0.002, z, 1.0, 0.0, 0.0, 0.0]  # noqa: E731
     episodes = [
