@@ -4,10 +4,10 @@ Prints one JSON line: for each Jacobian backend and control loop (``native``: th
 :mod:`torchrl_residual.envs.native`; ``python``: the per-tick NumPy law, as composer's ``before_substep``
 runs it) the median wall time of a policy step (law + MuJoCo step in dm_control's legacy order ``mj_step2`` +
 ``mj_step1``), the median of 100 bare ``mj_step`` calls from the same states with their torques held, their
-ratio (the issue's target: at most 1.5 for the default backend and loop), the per-tick cost of the Python law
-alone, and, when the TorchRL env builds, the median of one full ``env.step`` per loop. Loops and bare steps
-are timed interleaved, rep by rep, from the same states (the machine is shared and noisy). The backends are
-timed in free space (the arm above the board); the default backend also with the red shape pressed into the
+ratio (the target: at most 1.5 for the default backend and loop), the per-tick cost of the Python law
+alone, the task's reward on NumPy and on torch, and, when the TorchRL env builds, the median of one full
+``env.step`` per loop. Loops and bare steps are timed interleaved, rep by rep, from the same states (the
+machine is shared and noisy). The backends are timed in free space (the arm above the board); the default backend also with the red shape pressed into the
 pocket (contacts make ``mj_step`` dearer). One torch thread.
 
     .venv/bin/python benchmarks/env_step.py [--reps 100] [--no-env]
@@ -36,8 +36,8 @@ from torchrl_residual.envs.controller import (  # noqa: E402
     DEFAULT_LOOP,
     LOOPS,
     CartesianImpedanceController,
-    ImpedanceGains,
 )
+from torchrl_residual.envs.gains import ImpedanceGains  # noqa: E402
 from torchrl_residual.envs.kinematics import solve_ik  # noqa: E402
 from torchrl_residual.envs.scene import build_arena  # noqa: E402
 
@@ -172,6 +172,25 @@ def bench_env(reps: int) -> dict:
     return result
 
 
+def bench_reward(reps: int) -> dict:
+    """Median µs of the task's per-step reward, ``pose_reward`` on one ``[7]`` pose: NumPy (MuJoCo's
+    quaternion difference, what the task runs) against torch (``geometry.quat_angle``)."""
+    from torchrl_residual.envs.task import pose_reward
+
+    pose = np.array([0.01, -0.02, 0.03, 0.995, 0.0998, 0.0, 0.0])
+    goal = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+    inputs = {"numpy": (pose, goal), "torch": (torch.from_numpy(pose), torch.from_numpy(goal))}
+    out = {}
+    for name, (x, g) in inputs.items():
+        times = []
+        for _ in range(reps + 2):
+            t0 = time.perf_counter()
+            float(pose_reward(x, g, 100.0, 50.0))
+            times.append((time.perf_counter() - t0) * 1e6)
+        out[f"{name}_us"] = round(statistics.median(times[2:]), 2)
+    return out
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--reps", type=int, default=100, help="policy steps timed per backend")
@@ -189,6 +208,7 @@ def main():
             backend, args.reps if backend == "mujoco" else max(5, args.reps // 10)
         )
     result["insertion_contacts"] = {"mujoco": bench_backend("mujoco", args.reps, "insertion")}
+    result["reward"] = bench_reward(args.reps)
     if not args.no_env:
         try:
             env = bench_env(args.reps)

@@ -101,6 +101,24 @@ def test_pose_reward_matches_the_paper_form():
     assert r.tolist() == pytest.approx([-0.06 - 5.0, 0.0, -0.06 - 5.0], abs=1e-9)
 
 
+def test_pose_reward_numpy_equals_torch():
+    """The NumPy path (the task's, MuJoCo's quaternion difference) against the torch one, batched."""
+    gen = torch.Generator().manual_seed(0)
+    poses = torch.cat(
+        [
+            0.1 * torch.randn(4, 5, 3, generator=gen, dtype=torch.float64),
+            geo.quat_normalize(torch.randn(4, 5, 4, generator=gen, dtype=torch.float64)),
+        ],
+        -1,
+    )  # [4, 5, 7], angles up to pi
+    goal = poses[0, 0]
+    expected = pose_reward(poses, goal, w_p=100.0, w_q=50.0)  # [4, 5]
+    got = pose_reward(poses.numpy(), goal.numpy(), w_p=100.0, w_q=50.0)
+    assert isinstance(got, np.ndarray) and got.shape == (4, 5)
+    np.testing.assert_allclose(got, expected.numpy(), rtol=0, atol=1e-9)
+    assert got[0, 0] == 0.0
+
+
 # ---------------------------------------------------------------- reset
 def test_reset_starts_in_region_and_is_seeded():
     region = StartRegion()

@@ -53,8 +53,7 @@ class UbongoEnv(EnvBase):
         >>> from torchrl.envs import SerialEnv
         >>> from torchrl_residual.envs import UbongoEnv, UbongoEnvConfig
         >>> env = UbongoEnv(UbongoEnvConfig(gains="high"))
-        >>> env.set_seed(0)
-        0
+        >>> _ = env.set_seed(0)  # seeds composer's random state (the start poses)
         >>> td = env.rollout(2)
         >>> td["next", "reward"].shape, td["next", "success"].dtype
         (torch.Size([2, 1]), torch.bool)

@@ -41,7 +41,8 @@ class UbongoEnvironment(composer.Environment):
         >>> from torchrl_residual.envs import UbongoEnvConfig
         >>> from torchrl_residual.envs.environment import UbongoEnvironment
         >>> from torchrl_residual.envs.task import UbongoInsertion
-        >>> env = UbongoEnvironment(UbongoInsertion(UbongoEnvConfig(max_steps=2)), time_limit=float("inf"))
+        >>> task = UbongoInsertion(UbongoEnvConfig(max_steps=2))
+        >>> env = UbongoEnvironment(task, time_limit=float("inf"), strip_singleton_obs_buffer_dim=True)
         >>> timestep = env.reset()
         >>> timestep = env.step(timestep.observation["ee_pose"])  # hold the start pose
         >>> sorted(timestep.observation)

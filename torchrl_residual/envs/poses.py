@@ -9,7 +9,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-__all__ = ["pose_mul", "pose_inv", "site_pose", "IDENTITY_POSE"]
+__all__ = ["pose_mul", "pose_inv", "quat_angle", "site_pose", "IDENTITY_POSE"]
 
 #: The identity pose ``[0, 0, 0, 1, 0, 0, 0]``.
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
@@ -36,6 +36,20 @@ def pose_inv(a: np.ndarray) -> np.ndarray:
     out = np.empty(7)
     mujoco.mju_negQuat(out[3:], a[3:])
     mujoco.mju_rotVecQuat(out[:3], -a[:3], out[3:])
+    return out
+
+
+def quat_angle(q1: np.ndarray, q2: np.ndarray) -> np.ndarray:
+    """Shortest-path angle ``|q1 ⊖ q2|`` in radians between unit quaternions ``[*B, 4] -> [*B]``.
+
+    The NumPy twin of :func:`torchrl_residual.geometry.quat_angle` (``tests/test_task.py`` compares them).
+    """
+    q1, q2 = np.broadcast_arrays(np.asarray(q1, dtype=np.float64), np.asarray(q2, dtype=np.float64))
+    out = np.empty(q1.shape[:-1])  # [*B]
+    v = np.empty(3)
+    for i in np.ndindex(out.shape):
+        mujoco.mju_subQuat(v, np.ascontiguousarray(q1[i]), np.ascontiguousarray(q2[i]))
+        out[i] = np.linalg.norm(v)
     return out
 
 

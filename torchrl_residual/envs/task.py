@@ -29,6 +29,7 @@ from dm_control.composer.observation import observable
 
 from torchrl_residual import geometry as geo
 from torchrl_residual.demos import GOAL_POSE
+from torchrl_residual.envs import poses
 from torchrl_residual.envs.config import UbongoEnvConfig
 from torchrl_residual.envs.controller import CartesianImpedanceController
 from torchrl_residual.envs.kinematics import IKConvergenceError, solve_ik
@@ -41,9 +42,7 @@ __all__ = ["UbongoInsertion", "pose_reward"]
 _POSE_DIM = 7
 
 
-def pose_reward(
-    interest_pose_t: torch.Tensor, goal_pose: torch.Tensor, w_p: float, w_q: float
-) -> torch.Tensor:
+def pose_reward(interest_pose_t, goal_pose, w_p: float, w_q: float):
     """The paper's dense reward (Sec. IV-A) on the interest object's pose in T, batched ``[*B, 7] -> [*B]``.
 
     .. math::
@@ -51,7 +50,10 @@ def pose_reward(
         r = -w_p \\sum_i |p_{goal,i} - p_i| - w_q \\lVert q_{goal} \\ominus q \\rVert
 
     with positions in metres and the orientation error a shortest-path axis-angle in radians. The task
-    rewards every step with it, on the red shape's true pose.
+    rewards every step with it, on the red shape's true pose. Torch tensors give a tensor
+    (:func:`torchrl_residual.geometry.quat_angle`), NumPy arrays an array
+    (:func:`torchrl_residual.envs.poses.quat_angle`, one MuJoCo call: the task's per-step path, where torch's
+    overhead at batch 1 would cost about as much as the physics; ``benchmarks/env_step.py`` times both).
 
     Examples:
         >>> import torch
@@ -61,8 +63,10 @@ def pose_reward(
         >>> round(float(pose_reward(pose, goal, w_p=100.0, w_q=50.0)), 9)
         -3.0
     """
-    pos_err = (goal_pose[..., :3] - interest_pose_t[..., :3]).abs().sum(-1)  # [*B]
-    rot_err = geo.quat_angle(goal_pose[..., 3:], interest_pose_t[..., 3:])  # [*B]
+    is_torch = isinstance(interest_pose_t, torch.Tensor) or isinstance(goal_pose, torch.Tensor)
+    quat_angle = geo.quat_angle if is_torch else poses.quat_angle
+    pos_err = abs(goal_pose[..., :3] - interest_pose_t[..., :3]).sum(-1)  # [*B]
+    rot_err = quat_angle(goal_pose[..., 3:], interest_pose_t[..., 3:])  # [*B]
     return -w_p * pos_err - w_q * rot_err
 
 
@@ -88,7 +92,7 @@ class UbongoInsertion(composer.Task):
         )
         self._low = np.array([*config.workspace.low, -1.0, -1.0, -1.0, -1.0])
         self._high = np.array([*config.workspace.high, 1.0, 1.0, 1.0, 1.0])
-        self._goal = GOAL_POSE.clone()  # [7] float64, the inserted pose of I in T
+        self._goal = GOAL_POSE.numpy().copy()  # [7] float64, the inserted pose of I in T
         self._controller: CartesianImpedanceController | None = None
         self._x_wt = IDENTITY_POSE.copy()  # world pose of the target frame, set after compile
         self._x_tw = IDENTITY_POSE.copy()
@@ -292,10 +296,9 @@ class UbongoInsertion(composer.Task):
         cfg = self._config
         interest = self._in_target(site_pose(physics, self._panda.interest_site))  # [7] true X_TI
         self._true_interest = interest
-        pose = torch.from_numpy(interest)
-        self._reward = float(pose_reward(pose, self._goal, cfg.reward.w_p, cfg.reward.w_q))
-        pos_err = float(np.linalg.norm(interest[:3] - self._goal[:3].numpy()))
-        ang_err = float(geo.quat_angle(self._goal[3:], pose[3:]))
+        self._reward = float(pose_reward(interest, self._goal, cfg.reward.w_p, cfg.reward.w_q))
+        pos_err = float(np.linalg.norm(interest[:3] - self._goal[:3]))
+        ang_err = float(poses.quat_angle(self._goal[3:], interest[3:]))
         self._success = pos_err < cfg.success_position_tol and ang_err < cfg.success_angle_tol
 
     @property

@@ -1,9 +1,10 @@
 """Native (C) 1 kHz loop of the Cartesian impedance controller (paper Sec. III-A), built at first use.
 
-The per-tick law of :class:`~torchrl_residual.envs.controller.CartesianImpedanceController` costs 16-27 µs in
-NumPy (about 28 Python-level calls) against 9-14 µs for a free-space ``mj_step``; ``impedance.c`` runs the
-same law and the whole control step (set-point filter, law, ``ctrl``, ``mj_step2`` + ``mj_step1``, warning
-check) in one call, a few microseconds per tick.
+``impedance.c`` runs the per-tick law of
+:class:`~torchrl_residual.envs.controller.CartesianImpedanceController` and the whole control step
+(set-point filter, law, ``ctrl``, ``mj_step2`` + ``mj_step1``, warning check) in one call per policy step,
+where the Python loop makes about 30 NumPy/MuJoCo calls per tick (``benchmarks/env_step.py`` times both;
+``tests/test_native_loop.py`` checks them against each other).
 
 Build: the first :func:`load_library` compiles ``impedance.c`` with the system C compiler (``$CC``, else
 ``cc``/``gcc``) against the mujoco wheel's headers and ``libmujoco``, into a cache directory
