@@ -29,6 +29,7 @@ import torch
 from torchrl_residual.envs import arm, panda
 from torchrl_residual.envs.gains import ImpedanceGains, UnmodelledEffects
 from torchrl_residual.envs.impedance_law import impedance_torque
+from torchrl_residual.envs.poses import check_pose
 
 __all__ = [
     "CartesianImpedanceController",
@@ -245,23 +246,6 @@ class CartesianImpedanceController:
         mujoco.mju_mat2Quat(quat, self._xmat)
         return np.concatenate([self._xpos, quat])
 
-    @staticmethod
-    def _check_pose(pose, name: str) -> np.ndarray:
-        pose = np.array(pose, dtype=np.float64)
-        if pose.shape != (7,):
-            raise ValueError(
-                f"{name}: expected a pose of shape [7] (x, y, z, qw, qx, qy, qz), got {pose.shape}"
-            )
-        if not np.all(np.isfinite(pose)):
-            raise ValueError(f"{name}: contains NaN or Inf: {pose.tolist()}")
-        norm = float(np.linalg.norm(pose[3:]))
-        if abs(norm - 1.0) > 1e-3:
-            raise ValueError(
-                f"{name}: quaternion norm deviates from 1 by {abs(norm - 1.0):.3g} (tolerance 1e-3)"
-            )
-        pose[3:] /= norm
-        return pose
-
     def reset(self, q_nullspace: Sequence[float] | None = None, pose_world: Sequence[float] | None = None):
         """Start an episode.
 
@@ -276,7 +260,7 @@ class CartesianImpedanceController:
             if q_ns.shape != (self.n,) or not np.all(np.isfinite(q_ns)):
                 raise ValueError(f"q_nullspace: expected {self.n} finite joint angles, got {q_ns.tolist()}")
             self._q_ns[:] = q_ns
-        pose = self.tcp_pose() if pose_world is None else self._check_pose(pose_world, "pose_world")
+        pose = self.tcp_pose() if pose_world is None else check_pose(pose_world, "pose_world")
         self._p_des[:], self._q_des[:] = pose[:3], pose[3:]
         self._p_tgt[:], self._q_tgt[:] = pose[:3], pose[3:]
         np.multiply(self._p_tgt, self._alpha, out=self._a_p_tgt)
@@ -289,7 +273,7 @@ class CartesianImpedanceController:
 
     def set_target(self, pose_world: Sequence[float]):
         """The 10 Hz set-point ``x_des [7]`` in the world; the 1 kHz filter moves towards it."""
-        pose = self._check_pose(pose_world, "pose_world")
+        pose = check_pose(pose_world, "pose_world")
         if pose[3:] @ self._q_des < 0:
             pose[3:] *= -1.0
         self._p_tgt[:], self._q_tgt[:] = pose[:3], pose[3:]

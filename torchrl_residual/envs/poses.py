@@ -9,7 +9,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-__all__ = ["pose_mul", "pose_inv", "quat_angle", "site_pose", "IDENTITY_POSE"]
+__all__ = ["pose_mul", "pose_inv", "quat_angle", "site_pose", "check_pose", "IDENTITY_POSE"]
 
 #: The identity pose ``[0, 0, 0, 1, 0, 0, 0]``.
 IDENTITY_POSE = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
@@ -59,3 +59,21 @@ def site_pose(physics, site) -> np.ndarray:
     quat = np.empty(4)
     mujoco.mju_mat2Quat(quat, np.asarray(bound.xmat, dtype=np.float64))
     return np.concatenate([np.asarray(bound.xpos, dtype=np.float64), quat])
+
+
+def check_pose(pose, name: str) -> np.ndarray:
+    """``pose`` as a float64 ``[7]`` copy with its quaternion normalised.
+
+    Raises:
+        ValueError: naming ``name``, for a wrong shape, NaN or Inf, or a quaternion norm off 1 by over 1e-3.
+    """
+    pose = np.array(pose, dtype=np.float64)
+    if pose.shape != (7,):
+        raise ValueError(f"{name}: expected a pose of shape [7] (x, y, z, qw, qx, qy, qz), got {pose.shape}")
+    if not np.all(np.isfinite(pose)):
+        raise ValueError(f"{name}: contains NaN or Inf: {pose.tolist()}")
+    norm = float(np.linalg.norm(pose[3:]))
+    if abs(norm - 1.0) > 1e-3:
+        raise ValueError(f"{name}: quaternion norm deviates from 1 by {abs(norm - 1.0):.3g} (tolerance 1e-3)")
+    pose[3:] /= norm
+    return pose
