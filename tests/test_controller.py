@@ -14,12 +14,9 @@ from dm_control import mjcf
 
 from torchrl_residual import geometry
 from torchrl_residual.envs import panda as P
-from torchrl_residual.envs.controller import (
-    CartesianImpedanceController,
-    ImpedanceGains,
-    UnmodelledEffects,
-    impedance_torque,
-)
+from torchrl_residual.envs.controller import CartesianImpedanceController
+from torchrl_residual.envs.gains import ImpedanceGains, UnmodelledEffects
+from torchrl_residual.envs.impedance_law import impedance_torque
 from torchrl_residual.envs.scene import build_arena
 
 

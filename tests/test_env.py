@@ -12,7 +12,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_residual.envs import UbongoEnv, UbongoEnvConfig, make_env
-from torchrl_residual.envs.controller import ImpedanceGains
+from torchrl_residual.envs.gains import ImpedanceGains
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,9 @@ from dm_control import composer, mjcf
 from torchrl_residual import geometry as geo
 from torchrl_residual.envs import UbongoEnvConfig, UbongoInsertion, native
 from torchrl_residual.envs import panda as P
-from torchrl_residual.envs.controller import CartesianImpedanceController, ImpedanceGains
+from torchrl_residual.envs.controller import CartesianImpedanceController
 from torchrl_residual.envs.environment import UbongoEnvironment
+from torchrl_residual.envs.gains import ImpedanceGains
 from torchrl_residual.envs.kinematics import solve_ik
 from torchrl_residual.envs.scene import build_arena
 
