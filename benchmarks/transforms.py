@@ -78,7 +78,14 @@ def _skeleton(env):
 
 def _stack(env, promp, orientation, eps: float = 0.01):
     nominal = ProMPNominal(promp, orientation, nominal_steps=80)
-    return make_residual_env(env, nominal, VarianceGate(eps), PoseComposition(0.01, 0.1), include_phase=True)
+    return make_residual_env(
+        env,
+        nominal,
+        VarianceGate(eps),
+        PoseComposition(0.01, 0.1),
+        policy_obs_keys=("ee_pose",),
+        include_phase=True,
+    )
 
 
 def _paired_steps_us(stacked, bare, steps: int, seed: int) -> tuple[list[float], list[float]]:

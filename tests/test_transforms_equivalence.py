@@ -37,6 +37,7 @@ def _stack(env, gate):
         ProMPNominal(PROMP, ORIENTATION, grasp=GRASP, nominal_steps=5),
         GATES[gate](),
         PoseComposition(0.01, 0.1),
+        policy_obs_keys=("ee_pose",),
         include_phase=True,
     )
 

@@ -32,7 +32,12 @@ def make_env(horizon=(3, 5, 7), batch=(3,), grasp=GRASP, include_phase=True):
     nominal = ProMPNominal(PROMP, ORIENTATION, grasp=grasp, nominal_steps=STEPS)
     env = PoseLagEnv(batch_size=batch, horizon=horizon, grasp=grasp)
     return make_residual_env(
-        env, nominal, VarianceGate(0.01), PoseComposition(0.01, 0.1), include_phase=include_phase
+        env,
+        nominal,
+        VarianceGate(0.01),
+        PoseComposition(0.01, 0.1),
+        policy_obs_keys=("ee_pose",),
+        include_phase=include_phase,
     )
 
 
@@ -200,6 +205,7 @@ def test_panda_env_check():
         ProMPNominal(PROMP, ORIENTATION, nominal_steps=80),
         VarianceGate(0.01),
         PoseComposition(0.01, 0.1),
+        policy_obs_keys=("ee_pose",),
         include_phase=True,
     )
     check_env_specs(env)

@@ -8,17 +8,14 @@ resets. ParallelEnv costs 2-5 s per gate here, so two gates run in the default s
 from __future__ import annotations
 
 import functools
-import os
 
 import pytest
 import torch
 from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from torchrl_residual.testing import TEST_GATES, synthetic_promp  # noqa: E402
-from torchrl_residual.transforms import (  # noqa: E402
+from torchrl_residual.testing import TEST_GATES, synthetic_promp
+from torchrl_residual.transforms import (
     PoseComposition,
     ProMPNominal,
     make_residual_env,
@@ -40,6 +37,7 @@ def make_panda(gate: str, max_steps: int = 3, seed: int = 0):
         ProMPNominal(PROMP, ORIENTATION, nominal_steps=STEPS),
         GATES[gate](),
         PoseComposition(0.01, 0.1),
+        policy_obs_keys=("ee_pose",),
         include_phase=True,
     )
 

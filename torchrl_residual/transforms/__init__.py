@@ -7,26 +7,10 @@ residual in [-1, 1] to the env action. :func:`make_residual_env` stacks them. Se
 """
 
 from .composition import PoseComposition, ResidualAction
-from .factory import make_residual_env
+from .factory import default_policy_obs_keys, make_residual_env
 from .gates import AlwaysOnGate, DelayedGate, DistanceGate, Gate, NominalOnlyGate, TimeGate, VarianceGate
-from .integration import IntegratedResidual
-from .motion import PoseDelta
 from .nominal import NominalPolicy, ProMPNominal, chi2_quantile
 
-__all__ = [
-    "ProMPNominal",
-    "NominalPolicy",
-    "Gate",
-    "AlwaysOnGate",
-    "NominalOnlyGate",
-    "VarianceGate",
-    "DistanceGate",
-    "TimeGate",
-    "DelayedGate",
-    "PoseComposition",
-    "ResidualAction",
-    "IntegratedResidual",
-    "PoseDelta",
-    "make_residual_env",
-    "chi2_quantile",
-]
+__all__ = ["ProMPNominal", "NominalPolicy", "chi2_quantile", "PoseComposition", "ResidualAction"]
+__all__ += ["Gate", "AlwaysOnGate", "NominalOnlyGate", "VarianceGate", "DistanceGate", "TimeGate"]
+__all__ += ["DelayedGate", "make_residual_env", "default_policy_obs_keys"]

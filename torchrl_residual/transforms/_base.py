@@ -1,7 +1,6 @@
 """Shared plumbing of the residual transforms: spec registration, reset masks, key checks.
 
-TorchRL conventions this module encodes once, so the transforms do not rediscover them
-(see the project's TorchRL 0.14 notes):
+TorchRL conventions this module encodes once, so the transforms do not rediscover them:
 
 * ``Transform._reset`` does not call ``_call`` (pytorch/rl#2595): forward writers call it themselves.
 * Every key a transform writes is declared in the observation spec; per-env state is also declared in

@@ -9,49 +9,54 @@ action is recorded under ``record_key`` (``"env_action"``) for logging.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
-from typing import NamedTuple
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from ..geometry import hamilton_signs, quat_slerp
+from ..geometry import axis_angle_to_quat, quat_multiply, quat_slerp
 from ._base import check_spec_key, require_key
 
 __all__ = ["PoseComposition", "ResidualAction"]
 
-# |q| in [1 - 1e-3, 1 + 1e-3], checked on the squared norm
-_UNIT_SQ_LOW, _UNIT_SQ_HIGH = (1.0 - 1e-3) ** 2, (1.0 + 1e-3) ** 2
+UNIT_TOLERANCE = 1e-3
+"""A quaternion counts as unit when its norm lies in ``[1 - UNIT_TOLERANCE, 1 + UNIT_TOLERANCE]``."""
 
 
-def _sq_norm(values: list[float]) -> float:
-    return sum(v * v for v in values)
-
-
-def _limits(value: float | Sequence[float], name: str, owner: str) -> torch.Tensor:
+def _limits(value: float | Sequence[float], name: str) -> torch.Tensor:
     limit = torch.as_tensor(value, dtype=torch.float32)
     if limit.ndim == 0:
         limit = limit.expand(3).clone()
     if limit.shape != (3,) or not bool((limit > 0).all()) or not bool(torch.isfinite(limit).all()):
-        raise ValueError(f"{owner}: {name} must be a positive number or 3 positive numbers, got {value!r}")
+        raise ValueError(f"{name}: expected a positive number or 3 positive numbers, got {value!r}")
     return limit
+
+
+def gated_slerp(c_q: torch.Tensor, n_q: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
+    r"""The orientation of the gate's interpolant, :math:`\mathrm{slerp}(c_q, n_q, \alpha)`, ``[*B, 4]``.
+
+    ``alpha [*B, 1]`` is clamped to [0, 1], and the end points are exact: :math:`c_q` itself where
+    :math:`\alpha \le 0`, :math:`n_q` itself where :math:`\alpha \ge 1` (the slerp would return them up to
+    sign and rounding). The slerp is computed only when some row lies strictly inside (0, 1): most gates
+    (all but ``TimeGate``) give alpha in {0, 1}, and the slerp is most of a step's cost.
+    """
+    end = torch.where(alpha >= 1.0, n_q, c_q)  # [*B, 4]
+    inside = (alpha > 0.0) & (alpha < 1.0)  # [*B, 1]
+    if not bool(inside.any()):
+        return end
+    return torch.where(inside, quat_slerp(c_q, n_q, alpha.clamp(0.0, 1.0)), end)
 
 
 class _InverseComposition(Transform):
     """Common part: the policy-side action spec, env bounds, recording the env action, key checks."""
-
-    _env_dim: int | None = None
 
     def __init__(self, action_key: str, record_key: str | None, alpha_key: str | None, beta_key: str | None):
         super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
         self.action_key, self.record_key = action_key, record_key
         self.alpha_key, self.beta_key = alpha_key, beta_key
         self._low = self._high = None
-        self._cast_bounds: tuple[torch.Tensor, torch.Tensor] | None = None
-        self._consts_cache = None  # per-step constants of the subclass, rebuilt when the bounds change
 
     # -- specs ------------------------------------------------------------------------------------------
     def _policy_dim(self, env_leaf) -> int:
@@ -60,13 +65,15 @@ class _InverseComposition(Transform):
     def _check_env_leaf(self, env_leaf) -> None:
         pass
 
-    def transform_action_spec(self, action_spec: Composite) -> Composite:
-        env_leaf = action_spec[self.action_key]
-        self._check_env_leaf(env_leaf)
+    def _read_bounds(self, env_leaf) -> None:
         space = getattr(env_leaf, "space", None)
         if space is not None and hasattr(space, "low"):
             self._low, self._high = space.low.clone(), space.high.clone()
-            self._cast_bounds = self._consts_cache = None
+
+    def transform_action_spec(self, action_spec: Composite) -> Composite:
+        env_leaf = action_spec[self.action_key]
+        self._check_env_leaf(env_leaf)
+        self._read_bounds(env_leaf)
         action_spec[self.action_key] = Bounded(
             -1.0,
             1.0,
@@ -76,43 +83,42 @@ class _InverseComposition(Transform):
         )
         return action_spec
 
+    def _env_leaf(self):
+        return self.parent.full_action_spec[self.action_key] if self.parent is not None else None
+
     def _check_obs_spec(self, observation_spec: Composite) -> None:
-        name = type(self).__name__
         for key in (self.alpha_key, self.beta_key):
             if key is not None:
-                check_spec_key(observation_spec, key, name, 1)
+                check_spec_key(observation_spec, key, type(self).__name__, 1)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         self._check_obs_spec(observation_spec)
         if self.record_key is not None:
-            env_leaf = self.parent.full_action_spec[self.action_key] if self.parent is not None else None
-            dim = env_leaf.shape[-1] if env_leaf is not None else self._env_dim
+            env_leaf = self._env_leaf()
+            dim = env_leaf.shape[-1] if env_leaf is not None else self._record_dim()
             observation_spec[self.record_key] = Unbounded(
                 shape=(*observation_spec.shape, dim), dtype=torch.float32, device=observation_spec.device
             )
         return observation_spec
 
-    def _bounds(self, like: torch.Tensor | None = None):
-        """The env action's ``(low, high)`` (``None`` if unbounded), cast like ``like`` and cached."""
-        if self._low is None and self.parent is not None:
-            leaf = self.parent.full_action_spec[self.action_key]
-            space = getattr(leaf, "space", None)
-            if space is not None and hasattr(space, "low"):
-                self._low, self._high = space.low.clone(), space.high.clone()
-        if like is None or self._low is None:
-            return self._low, self._high
-        cast = self._cast_bounds
-        if cast is None or cast[0].dtype != like.dtype or cast[0].device != like.device:
-            cast = self._cast_bounds = (self._low.to(like), self._high.to(like))
-        return cast
+    def _record_dim(self) -> int:
+        raise NotImplementedError
 
-    def _gate(self, tensordict: TensorDictBase, shape) -> tuple[torch.Tensor, torch.Tensor]:
+    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The env action's ``(low, high)`` in ``like``'s dtype, ``(None, None)`` for an unbounded action."""
+        if self._low is None and self.parent is not None:
+            self._read_bounds(self._env_leaf())
+        if self._low is None:
+            return None, None
+        return self._low.to(like), self._high.to(like)
+
+    def _gate(self, tensordict: TensorDictBase, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(alpha, beta)`` ``[*B, 1]`` in ``like``'s dtype; a key set to ``None`` reads as 1."""
         name = type(self).__name__
-        if self.alpha_key is None or self.beta_key is None:
-            one = torch.ones((*shape, 1), dtype=torch.float32, device=tensordict.device)
+        one = torch.ones((*like.shape[:-1], 1), dtype=like.dtype, device=like.device)
         alpha = one if self.alpha_key is None else require_key(tensordict, self.alpha_key, name, 1)
         beta = one if self.beta_key is None else require_key(tensordict, self.beta_key, name, 1)
-        return alpha, beta
+        return alpha.to(like.dtype), beta.to(like.dtype)
 
     # -- forward path: only the record -------------------------------------------------------------------
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -156,32 +162,43 @@ class PoseComposition(_InverseComposition):
     At :math:`\alpha = \beta = 1` this is the paper's :math:`p_{des} = p_{nom} + \Delta p`,
     :math:`q_{des} = \Delta q \circ q_{nom}` (world-frame delta rotation); at :math:`\beta = 0` the env
     receives exactly the nominal (if :math:`\alpha = 1`); at :math:`\alpha = 0` the residual acts alone
-    around the current pose. The position is clipped to the env's action bounds; quaternions are
-    (w, x, y, z).
+    around the current pose. The residual is clipped to [-1, 1] and the position to the env's action bounds;
+    alpha is clamped to [0, 1] in the slerp (see :func:`gated_slerp`); quaternions are (w, x, y, z).
 
     The agent-facing action spec is ``Bounded(-1, 1, shape=[*B, 6])``; the env keeps its 7-D pose spec.
     The env action is recorded under ``record_key`` (at reset: the current pose, i.e. "hold").
 
-    A step is a few small tensor operations: the exp map, then ``W(dq) [p, q] + [dp, 0]`` with the
-    block-diagonal ``W(dq) = diag(I_3, L(dq))`` (``L``: the quaternion left-multiplication matrix). The
-    unit-norm checks and the gate's kind share one host read per step; when every row has the same alpha in
-    {0, 1} that end point is used as it is (no lerp), and when beta is also 0 the residual is not composed at
-    all (the env receives exactly the interpolant, whatever the residual holds).
-
     Args:
-        max_delta_pos: position limit (m) of the residual, a number or 3 numbers.
-        max_delta_rot: rotation limit (rad) of each axis-angle coordinate, a number or 3 numbers.
+        max_delta_pos: position limit :math:`\Delta p_{max}` (m) of the residual, a number or 3 numbers.
+        max_delta_rot: rotation limit :math:`\Delta\nu_{max}` (rad) of each axis-angle coordinate, a number
+            or 3 numbers.
         current_pose_key: key of the current end-effector pose ``[*B, 7]``.
         nominal_key: key of the nominal pose ``[*B, 7]`` (e.g. from ``ProMPNominal``).
         record_key: where the composed env action is recorded; ``None`` disables it.
         alpha_key, beta_key: keys of the adaptation parameters ``[*B, 1]``; ``None`` means 1.
+        action_key: the action key, the agent's residual before the inverse and the env's pose after it.
         check_quaternions: check on every step that the current and nominal quaternions are unit norm
-            (read on the host together with the gate's alpha and beta: the numbers themselves for an
-            unbatched env, one ``[2, 5]`` reduction for a batch); turn off to skip the read (the step then
-            always composes the residual).
+            (one host read per step); turn off to skip the read.
 
     Raises:
-        ValueError: on bad limits, an env action that is not ``[*B, 7]``, or missing/mis-shaped keys.
+        ValueError: on bad limits, an env action that is not ``[*B, 7]``, missing or mis-shaped keys, or
+            (with ``check_quaternions``) a non-unit quaternion.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> comp = PoseComposition(max_delta_pos=0.01, max_delta_rot=0.1)
+        >>> identity = torch.tensor([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+        >>> nominal = identity + torch.tensor([0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+        >>> td = TensorDict(
+        ...     ee_pose=identity, nominal_pose=nominal, alpha=torch.ones(1), beta=torch.ones(1),
+        ...     action=torch.tensor([1.0, 0.0, 0.0, 0.0, 0.0, 0.0]),
+        ... )
+        >>> comp.inv(td)["action"]  # p_nom + 1 cm along x, the nominal orientation
+        tensor([0.1100, 0.0000, 0.0000, 1.0000, 0.0000, 0.0000, 0.0000])
+        >>> td["beta"] = torch.zeros(1)
+        >>> torch.equal(comp.inv(td)["action"], nominal)  # beta = 0: exactly the nominal
+        True
     """
 
     def __init__(
@@ -197,14 +214,16 @@ class PoseComposition(_InverseComposition):
         check_quaternions: bool = True,
     ):
         super().__init__(action_key, record_key, alpha_key, beta_key)
-        self.register_buffer("max_delta_pos", _limits(max_delta_pos, "max_delta_pos", "PoseComposition"))
-        self.register_buffer("max_delta_rot", _limits(max_delta_rot, "max_delta_rot", "PoseComposition"))
+        self.register_buffer("max_delta_pos", _limits(max_delta_pos, "max_delta_pos"))
+        self.register_buffer("max_delta_rot", _limits(max_delta_rot, "max_delta_rot"))
         self.current_pose_key, self.nominal_key = current_pose_key, nominal_key
         self.check_quaternions = check_quaternions
-        self._env_dim = 7
 
     def _policy_dim(self, env_leaf):
         return 6
+
+    def _record_dim(self):
+        return 7
 
     def _check_env_leaf(self, env_leaf):
         if env_leaf.shape[-1:] != (7,):
@@ -226,132 +245,38 @@ class PoseComposition(_InverseComposition):
             raise ValueError(
                 f"PoseComposition: residual {self.action_key!r} must be [*B, 6], got {tuple(residual.shape)}"
             )
-        current = require_key(tensordict, self.current_pose_key, "PoseComposition", 7)  # [*B, 7]
-        nominal = require_key(tensordict, self.nominal_key, "PoseComposition", 7)  # [*B, 7]
-        alpha, beta = self._gate(tensordict, residual.shape[:-1])  # [*B, 1] each
-        out_dtype, dtype = residual.dtype, current.dtype
-        nominal, alpha, beta, residual = (
-            x if x.dtype == dtype else x.to(dtype) for x in (nominal, alpha, beta, residual)
-        )
-        consts = self._constants(current)
-        exact_gate, alpha_all, beta_all = self._check(current, nominal, alpha, beta, consts)
-        # torch.lerp is exact at the end points: alpha = 1 gives the nominal, alpha = 0 the current pose,
-        # so for the gates' usual alpha in {0, 1} its quaternion part is exactly c_q or n_q
-        if alpha_all == 1.0 or alpha_all == 0.0:  # one end point for every row: that pose itself
-            interp = nominal if alpha_all == 1.0 else current  # [*B, 7]
-        else:
-            interp = torch.lerp(current, nominal, alpha)  # [*B, 7]
-        if not exact_gate:  # slerp only when a gate interpolates (e.g. TimeGate); alpha is clamped to [0, 1]
-            c_q, n_q = current[..., 3:], nominal[..., 3:]
-            frac = torch.minimum(alpha, 1.0 - alpha)  # > 0 inside (0, 1)
-            q_interp = torch.where(alpha >= 1.0, n_q, c_q)
-            q_interp = torch.where(frac > 0, quat_slerp(c_q, n_q, alpha.clamp(0.0, 1.0)), q_interp)
-            interp = torch.cat([interp[..., :3], q_interp], -1)  # [*B, 7]
-        elif beta_all == 0.0:  # the residual does not act: the env gets exactly the interpolant
-            if consts.low is not None:
-                out = torch.clamp(interp, consts.low, consts.high)
-            else:
-                out = interp.clone() if interp is current or interp is nominal else interp
-            return out if out.dtype == out_dtype else out.to(out_dtype)
-        # [dp, dnu / 2] = beta * clip(r) * [dp_max, dnu_max / 2]: the half angle feeds the exp map directly
-        scale = consts.max_delta_half if beta_all == 1.0 else beta * consts.max_delta_half
-        delta = torch.clamp(residual, consts.minus_one, consts.one) * scale  # [*B, 6]
-        # exp(beta dnu) = [cos(|h|), sinc(|h| / pi) h] with h = beta dnu / 2 (geometry.axis_angle_to_quat)
-        half = delta[..., 3:]  # [*B, 3]
-        angle = torch.linalg.vector_norm(half, dim=-1, keepdim=True)  # [*B, 1]
-        dq = torch.cat([torch.cos(angle), torch.sinc(angle * consts.inv_pi) * half], -1)  # [*B, 4]
-        # [p + dp, exp(beta dnu) ∘ q] for interp = [p, q] is W(dq) interp + [dp, 0], with the block-diagonal
-        # W(dq) = diag(I_3, L(dq)) and L(dq) the left-multiplication matrix of dq (geometry.hamilton_signs)
-        if interp.ndim == 1:
-            w = torch.addmv(consts.w_offset, consts.w_map, dq).view(7, 7)  # [7, 7]
-            out = torch.addmv(torch.mv(consts.pad, delta), w, interp)  # [7]
-        else:
-            w = torch.addmm(consts.w_offset, dq.reshape(-1, 4), consts.w_map.T)  # [prod B, 49]
-            w = w.view(*dq.shape[:-1], 7, 7)  # [*B, 7, 7]
-            out = (w @ interp.unsqueeze(-1)).squeeze(-1) + delta @ consts.pad.T  # [*B, 7]
-        if consts.low is not None:  # position clipped to the env's bounds; the quaternion's are +-inf
-            out = torch.clamp(out, consts.low, consts.high)
-        return out if out.dtype == out_dtype else out.to(out_dtype)
+        c = require_key(tensordict, self.current_pose_key, "PoseComposition", 7)  # [*B, 7]
+        n = require_key(tensordict, self.nominal_key, "PoseComposition", 7).to(c.dtype)  # [*B, 7]
+        alpha, beta = self._gate(tensordict, c)  # [*B, 1] each
+        if self.check_quaternions:
+            self._check_unit_quaternions(c, n)
+        r = residual.to(c.dtype).clamp(-1.0, 1.0)  # [*B, 6]
+        dp = r[..., :3] * self.max_delta_pos.to(c.dtype)  # Δp [*B, 3]
+        dnu = r[..., 3:] * self.max_delta_rot.to(c.dtype)  # Δν [*B, 3]
+        # p_des = c_p + alpha (n_p - c_p) + beta dp; lerp is exact at alpha = 0 and 1
+        p_des = torch.lerp(c[..., :3], n[..., :3], alpha) + beta * dp  # [*B, 3]
+        # q_des = exp(beta dnu) ∘ slerp(c_q, n_q, alpha)
+        q_des = quat_multiply(axis_angle_to_quat(beta * dnu), gated_slerp(c[..., 3:], n[..., 3:], alpha))
+        low, high = self._bounds(p_des)
+        if low is not None:  # the position's bounds; the quaternion is not bounded
+            p_des = torch.clamp(p_des, low[..., :3], high[..., :3])
+        return torch.cat([p_des, q_des], -1).to(residual.dtype)  # [*B, 7]
 
-    def _check(
-        self,
-        current: torch.Tensor,
-        nominal: torch.Tensor,
-        alpha: torch.Tensor,
-        beta: torch.Tensor,
-        consts: _PoseConstants,
-    ) -> tuple[bool, float | None, float | None]:
-        """The unit-norm checks and the gate's kind in one host read: ``(exact_gate, alpha_all, beta_all)``.
+    def _check_unit_quaternions(self, current: torch.Tensor, nominal: torch.Tensor) -> None:
+        """Raise if a current or nominal quaternion is not unit norm (NaN and Inf fail too)."""
+        norms = torch.linalg.vector_norm(torch.stack([current[..., 3:], nominal[..., 3:]]), dim=-1)  # [2, *B]
+        unit = (norms - 1.0).abs() <= UNIT_TOLERANCE  # [2, *B]
+        if bool(unit.all()):
+            return
+        for key, row_norms, row_unit in zip((self.current_pose_key, self.nominal_key), norms, unit):
+            if not bool(row_unit.all()):
+                raise ValueError(
+                    f"PoseComposition: {key!r} has a non-unit quaternion (norms {row_norms.tolist()}, "
+                    f"tolerance {UNIT_TOLERANCE}); normalise it where it is written"
+                )
 
-        ``exact_gate``: every alpha is 0 or 1 (``alpha (alpha - 1) == 0``; < 0 inside (0, 1), > 0 outside
-        [0, 1], NaN for NaN). ``alpha_all``/``beta_all``: the value every row shares, else ``None``. An
-        unbatched env's 16 numbers are checked on the host; batched rows reduce to one ``[2, 5]`` read.
-        Without ``check_quaternions`` nothing is read but ``exact_gate``.
-        """
-        if not self.check_quaternions:
-            return not bool((alpha * (alpha - consts.one)).any()), None, None
-        if current.ndim == 1:  # unbatched: the numbers themselves
-            a, b = alpha.tolist()[0], beta.tolist()[0]
-            low = high = [_sq_norm(current.tolist()[3:]), _sq_norm(nominal.tolist()[3:]), a * (a - 1.0), a, b]
-        else:  # per row [|c_q|^2, |n_q|^2, alpha (alpha - 1), alpha, beta]: one product, one matrix product
-            stacked = torch.cat([current, nominal, alpha, beta], -1)  # [*B, 16]
-            features = torch.cat([stacked * (stacked - consts.alpha_one), stacked], -1)  # [*B, 32]
-            low, high = torch.aminmax((features @ consts.stats).reshape(-1, 5), dim=0)  # NaN propagates
-            low, high = low.tolist(), high.tolist()
-        for i, key in enumerate((self.current_pose_key, self.nominal_key)):
-            if not (low[i] >= _UNIT_SQ_LOW and high[i] <= _UNIT_SQ_HIGH):  # NaN and Inf fail too
-                norms = torch.linalg.vector_norm((current, nominal)[i][..., 3:], dim=-1).tolist()
-                raise ValueError(f"PoseComposition: {key!r} has a non-unit quaternion (norms {norms})")
-        uniform = [lo if lo == hi else None for lo, hi in zip(low[3:], high[3:])]
-        return low[2] == 0.0 and high[2] == 0.0, uniform[0], uniform[1]
-
-    def _constants(self, like: torch.Tensor) -> _PoseConstants:
-        """The per-step constants in ``like``'s dtype and device (cached: limits and bounds are fixed)."""
-        cache = self._consts_cache
-        if cache is None or cache.one.dtype != like.dtype or cache.one.device != like.device:
-            cache = _PoseConstants.build(self, like)
-            if cache.low is not None or self.parent is not None:  # standalone: the bounds may come later
-                self._consts_cache = cache
-        return cache
-
-
-class _PoseConstants(NamedTuple):
-    one: torch.Tensor  # [1]
-    minus_one: torch.Tensor  # [1]
-    inv_pi: torch.Tensor  # [1]
-    max_delta_half: torch.Tensor  # [6]: [dp_max, dnu_max / 2]
-    w_offset: torch.Tensor  # [49]: diag(I_3, 0) flattened
-    w_map: torch.Tensor  # [49, 4]: dq -> diag(0, L(dq)) flattened
-    pad: torch.Tensor  # [7, 6]: delta -> [dp, 0]
-    alpha_one: torch.Tensor  # [16]: 1 at alpha's place in [current, nominal, alpha, beta]
-    stats: torch.Tensor  # [32, 5]: |c_q|^2, |n_q|^2, alpha (alpha - 1), alpha, beta from the features
-    low: torch.Tensor | None  # [*Bs, 7]: env position bounds, -inf for the quaternion
-    high: torch.Tensor | None
-
-    @classmethod
-    def build(cls, comp: PoseComposition, like: torch.Tensor) -> _PoseConstants:
-        kw = {"dtype": like.dtype, "device": like.device}
-        half = torch.cat([comp.max_delta_pos, 0.5 * comp.max_delta_rot]).to(**kw)
-        w_offset = torch.zeros(7, 7, **kw)
-        w_offset[:3, :3] = torch.eye(3, **kw)
-        # (a ∘ b)_k = sum_ij a_i b_j H[i, j, k], so L(a)[k, j] = sum_i a_i H[i, j, k]
-        signs = hamilton_signs().reshape(4, 4, 4).to(**kw)  # [i, j, k]
-        w_map = torch.zeros(7, 7, 4, **kw)
-        w_map[3:, 3:] = signs.permute(2, 1, 0)  # [k, j, i]
-        pad = torch.zeros(7, 6, **kw)
-        pad[:3, :3] = torch.eye(3, **kw)
-        alpha_one = torch.zeros(16, **kw)
-        alpha_one[14] = 1.0
-        stats = torch.zeros(32, 5, **kw)  # rows: [x (x - alpha_one), x] for x = [c, n, alpha, beta]
-        stats[3:7, 0] = stats[10:14, 1] = stats[14, 2] = stats[16 + 14, 3] = stats[16 + 15, 4] = 1.0
-        low, high = comp._bounds(like)
-        if low is not None:
-            inf = torch.full((*low.shape[:-1], 4), torch.inf, **kw)
-            low, high = torch.cat([low[..., :3], -inf], -1), torch.cat([high[..., :3], inf], -1)
-        one = torch.ones(1, **kw)
-        inv_pi = torch.full((1,), 1.0 / math.pi, **kw)
-        w_offset, w_map = w_offset.reshape(49), w_map.reshape(49, 4)
-        return cls(one, -one, inv_pi, half, w_offset, w_map, pad, alpha_one, stats, low, high)
+    def extra_repr(self) -> str:
+        return f"max_delta_pos={self.max_delta_pos.tolist()}, max_delta_rot={self.max_delta_rot.tolist()}"
 
 
 class ResidualAction(_InverseComposition):
@@ -370,7 +295,24 @@ class ResidualAction(_InverseComposition):
     Args:
         nominal_key: key of the nominal action, the env action's shape.
         scale: scale :math:`s` of the residual (a number or one per action dimension), ``> 0``.
+        alpha_key, beta_key: keys of the adaptation parameters ``[*B, 1]``; ``None`` means 1.
         record_key: where the composed env action is recorded (at reset: the nominal); ``None`` disables it.
+        action_key: the action key, the agent's residual before the inverse and the env's action after it.
+
+    Raises:
+        ValueError: on a scale that is not ``> 0`` or does not match the action, or a nominal of another
+            shape than the action.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> comp = ResidualAction(scale=0.5)
+        >>> td = TensorDict(
+        ...     nominal_action=torch.tensor([0.2, -0.2]), alpha=torch.ones(1), beta=torch.ones(1),
+        ...     action=torch.tensor([1.0, 0.5]),
+        ... )
+        >>> comp.inv(td)["action"]  # a_nom + 0.5 a_res (no env: no bounds to clip to)
+        tensor([0.7000, 0.0500])
     """
 
     def __init__(
@@ -385,7 +327,7 @@ class ResidualAction(_InverseComposition):
         super().__init__(action_key, record_key, alpha_key, beta_key)
         scale = torch.as_tensor(scale, dtype=torch.float32)
         if not bool((scale > 0).all()):
-            raise ValueError(f"ResidualAction: scale must be > 0, got {scale.tolist()}")
+            raise ValueError(f"scale: expected > 0, got {scale.tolist()}")
         self.register_buffer("scale", scale)
         self.nominal_key = nominal_key
 
@@ -402,12 +344,11 @@ class ResidualAction(_InverseComposition):
     def _check_obs_spec(self, observation_spec):
         super()._check_obs_spec(observation_spec)
         leaf = check_spec_key(observation_spec, self.nominal_key, "ResidualAction")
-        env_leaf = self.parent.full_action_spec[self.action_key] if self.parent is not None else None
+        env_leaf = self._env_leaf()
         if env_leaf is not None and leaf.shape[-1:] != env_leaf.shape[-1:]:
             raise ValueError(
-                f"ResidualAction: nominal {self.nominal_key!r} has shape {tuple(leaf.shape)} "
-                f"but the env action "
-                f"{self.action_key!r} has shape {tuple(env_leaf.shape)}"
+                f"ResidualAction: nominal {self.nominal_key!r} has shape {tuple(leaf.shape)} but the env "
+                f"action {self.action_key!r} has shape {tuple(env_leaf.shape)}"
             )
 
     def _reset_record(self, tensordict_reset):
@@ -417,16 +358,16 @@ class ResidualAction(_InverseComposition):
         nominal = require_key(tensordict, self.nominal_key, "ResidualAction")
         if nominal.shape != residual.shape:
             raise ValueError(
-                f"ResidualAction: nominal {self.nominal_key!r} has shape {tuple(nominal.shape)} "
-                f"but the residual "
-                f"{self.action_key!r} has shape {tuple(residual.shape)}"
+                f"ResidualAction: nominal {self.nominal_key!r} has shape {tuple(nominal.shape)} but the "
+                f"residual {self.action_key!r} has shape {tuple(residual.shape)}"
             )
-        alpha, beta = self._gate(tensordict, residual.shape[:-1])
-        dtype = residual.dtype
-        action = alpha.to(dtype) * nominal.to(dtype) + beta.to(dtype) * self.scale.to(dtype) * residual.clamp(
-            -1, 1
-        )
-        low, high = self._bounds()
+        alpha, beta = self._gate(tensordict, residual)
+        scale = self.scale.to(residual.dtype)
+        action = alpha * nominal.to(residual.dtype) + beta * scale * residual.clamp(-1.0, 1.0)
+        low, high = self._bounds(action)
         if low is not None:
-            action = torch.maximum(torch.minimum(action, high.to(action)), low.to(action))
+            action = torch.clamp(action, low, high)
         return action
+
+    def extra_repr(self) -> str:
+        return f"nominal_key={self.nominal_key!r}, scale={self.scale.tolist()}"

@@ -9,9 +9,10 @@ read them at time ``t`` in their inverse.
 
 Gates are stateless: alpha and beta are recomputed from the current observation on every reset and step,
 so partial resets need no bookkeeping, and they are declared as observations only (not as state): like
-``nominal_pose``, they reach a composition inside a batched env's worker through the worker's own data
-(checked by the SerialEnv/ParallelEnv and inner/outer equivalence tests), and declaring them as state too
-only added per-step key copies.
+``nominal_pose``, they reach a composition inside a batched env's worker through the worker's own data.
+
+Each gate checks its arguments in ``__init__`` and raises ``ValueError("<argument>: expected ..., got ...")``,
+so that a caller (e.g. a config loader) can prefix where the argument came from.
 """
 
 from __future__ import annotations
@@ -24,21 +25,21 @@ from torchrl.data import Bounded, Composite
 
 from ._base import StateWriter, check_spec_key, require_key
 
-__all__ = [
-    "Gate",
-    "AlwaysOnGate",
-    "NominalOnlyGate",
-    "VarianceGate",
-    "DistanceGate",
-    "TimeGate",
-    "DelayedGate",
-]
+__all__ = ["Gate", "AlwaysOnGate", "NominalOnlyGate", "VarianceGate"]
+__all__ += ["DistanceGate", "TimeGate", "DelayedGate"]
+
+
+def _expect(ok: bool, argument: str, expected: str, value) -> None:
+    """Raise ``ValueError("<argument>: expected <expected>, got <value>")`` unless ``ok``."""
+    if not ok:
+        raise ValueError(f"{argument}: expected {expected}, got {value!r}")
 
 
 class Gate(StateWriter):
     """Base of the gates: writes ``alpha_key`` and ``beta_key`` ``[*B, 1]`` float32 in [0, 1].
 
     Subclasses implement :meth:`gate`, mapping the tensordict to ``(alpha, beta)``, each ``[*B, 1]``.
+    Every gate takes the keys it writes as its last two arguments, ``alpha_key`` and ``beta_key``.
     """
 
     def __init__(self, in_keys: Sequence[str] = (), alpha_key: str = "alpha", beta_key: str = "beta"):
@@ -52,9 +53,7 @@ class Gate(StateWriter):
         alpha, beta = self.gate(tensordict)
         shape = (*tensordict.batch_size, 1)
         for key, value in ((self.alpha_key, alpha), (self.beta_key, beta)):
-            if value.dtype != torch.float32:
-                value = value.to(torch.float32)
-            tensordict.set(key, value if value.shape == shape else value.expand(shape))
+            tensordict.set(key, value.to(torch.float32).expand(shape))
         return tensordict
 
     def _new_specs(self, shape, device):
@@ -72,17 +71,11 @@ class Gate(StateWriter):
         self._check_in_spec(observation_spec)
         return super().transform_observation_spec(observation_spec)
 
-    def _like(self, like: torch.Tensor, value: float) -> torch.Tensor:
-        """``value`` as a ``[1]`` tensor of ``like``'s dtype and device, cached (a Python number in a tensor
-        op costs a scalar wrap per call; the comparison rounds it to ``like``'s dtype either way)."""
-        cache = self.__dict__.get("_like_cache")
-        tensor = None if cache is None or cache[0] != value else cache[1]
-        if tensor is None or tensor.dtype != like.dtype or tensor.device != like.device:
-            cache = self._like_cache = (value, torch.tensor([value], dtype=like.dtype, device=like.device))
-        return cache[1]
-
     def _constant(self, tensordict: TensorDictBase, value: float) -> torch.Tensor:
         return torch.full((*tensordict.batch_size, 1), value, dtype=torch.float32, device=tensordict.device)
+
+    def _read(self, tensordict: TensorDictBase, key: str) -> torch.Tensor:
+        return require_key(tensordict, key, type(self).__name__)
 
     def extra_repr(self) -> str:
         return ""
@@ -106,7 +99,14 @@ class AlwaysOnGate(Gate):
 
 
 class NominalOnlyGate(Gate):
-    r"""The nominal baseline: :math:`\alpha = 1, \beta = 0`, the residual is ignored."""
+    r"""The nominal baseline: :math:`\alpha = 1, \beta = 0`, the residual is ignored.
+
+    Examples:
+        >>> from tensordict import TensorDict
+        >>> td = NominalOnlyGate()(TensorDict(batch_size=[2]))
+        >>> td["alpha"].squeeze(-1).tolist(), td["beta"].squeeze(-1).tolist()
+        ([1.0, 1.0], [0.0, 0.0])
+    """
 
     def gate(self, tensordict):
         return self._constant(tensordict, 1.0), self._constant(tensordict, 0.0)
@@ -128,19 +128,26 @@ class VarianceGate(Gate):
 
     Raises:
         ValueError: if ``eps <= 0``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> gate = VarianceGate(eps=0.01)  # 1 cm
+        >>> std = torch.tensor([[0.05, 0.02, 0.03], [0.05, 0.008, 0.03]])  # the second: 8 mm along y
+        >>> gate(TensorDict(nominal_std=std, batch_size=[2]))["beta"].squeeze(-1).tolist()
+        [0.0, 1.0]
     """
 
     def __init__(
         self, eps: float, std_key: str = "nominal_std", alpha_key: str = "alpha", beta_key: str = "beta"
     ):
-        if not eps > 0:
-            raise ValueError(f"VarianceGate: eps must be > 0, got {eps}")
+        _expect(eps > 0, "eps", "> 0", eps)
         super().__init__([std_key], alpha_key, beta_key)
         self.eps, self.std_key = float(eps), std_key
 
     def gate(self, tensordict):
-        std = require_key(tensordict, self.std_key, "VarianceGate")  # [*B, D]
-        beta = torch.le(std.amin(-1, keepdim=True), self._like(std, self.eps)).to(torch.float32)  # [*B, 1]
+        std = self._read(tensordict, self.std_key)  # [*B, D]
+        beta = (std.amin(-1, keepdim=True) <= self.eps).to(torch.float32)  # [*B, 1]
         return torch.ones_like(beta), beta
 
     def extra_repr(self):
@@ -163,6 +170,14 @@ class DistanceGate(Gate):
 
     Raises:
         ValueError: if ``threshold <= 0`` or ``goal`` is not 3 numbers.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> position = torch.tensor([[0.01, 0.0, 0.0], [0.1, 0.0, 0.0]])
+        >>> td = DistanceGate(threshold=0.02)(TensorDict(interest_pose=position, batch_size=[2]))
+        >>> td["alpha"].squeeze(-1).tolist(), td["beta"].squeeze(-1).tolist()
+        ([0.0, 1.0], [1.0, 0.0])
     """
 
     def __init__(
@@ -173,14 +188,12 @@ class DistanceGate(Gate):
         alpha_key: str = "alpha",
         beta_key: str = "beta",
     ):
-        if not threshold > 0:
-            raise ValueError(f"DistanceGate: threshold must be > 0 (metres), got {threshold}")
-        goal = torch.as_tensor(goal, dtype=torch.float32)
-        if goal.shape != (3,):
-            raise ValueError(f"DistanceGate: goal must be a position of shape [3], got {tuple(goal.shape)}")
+        _expect(threshold > 0, "threshold", "> 0 (metres)", threshold)
+        goal_tensor = torch.as_tensor(goal, dtype=torch.float32)
+        _expect(goal_tensor.shape == (3,), "goal", "a position of 3 numbers", goal)
         super().__init__([pose_key], alpha_key, beta_key)
         self.threshold, self.pose_key = float(threshold), pose_key
-        self.register_buffer("goal", goal)
+        self.register_buffer("goal", goal_tensor)
 
     def _check_in_spec(self, observation_spec):
         leaf = check_spec_key(observation_spec, self.pose_key, "DistanceGate")
@@ -190,7 +203,7 @@ class DistanceGate(Gate):
             )
 
     def gate(self, tensordict):
-        pos = require_key(tensordict, self.pose_key, "DistanceGate")[..., :3]  # [*B, 3]
+        pos = self._read(tensordict, self.pose_key)[..., :3]  # [*B, 3]
         dist = (pos - self.goal.to(pos)).norm(dim=-1, keepdim=True)  # [*B, 1]
         beta = (dist < self.threshold).to(torch.float32)
         return 1.0 - beta, beta
@@ -216,24 +229,23 @@ class TimeGate(Gate):
 
     Raises:
         ValueError: if ``settling_steps <= 0``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> t = torch.tensor([[0], [5], [20]])
+        >>> TimeGate(settling_steps=10)(TensorDict(step_count=t, batch_size=[3]))["beta"].squeeze(-1).tolist()
+        [1.0, 0.5, 0.0]
     """
 
-    def __init__(
-        self,
-        settling_steps: int,
-        step_count_key: str = "step_count",
-        alpha_key: str = "alpha",
-        beta_key: str = "beta",
-    ):
-        if not settling_steps > 0:
-            raise ValueError(f"TimeGate: settling_steps must be > 0, got {settling_steps}")
+    def __init__(self, settling_steps: int, step_count_key="step_count", alpha_key="alpha", beta_key="beta"):
+        _expect(settling_steps > 0, "settling_steps", "> 0", settling_steps)
         super().__init__([step_count_key], alpha_key, beta_key)
         self.settling_steps, self.step_count_key = settling_steps, step_count_key
 
     def gate(self, tensordict):
-        t = require_key(tensordict, self.step_count_key, "TimeGate").to(torch.float32)  # [*B, 1]
         T = float(self.settling_steps)
-        beta = ((T - t) / T).clamp_min(0.0)
+        beta = ((T - self._read(tensordict, self.step_count_key).float()) / T).clamp_min(0.0)  # [*B, 1]
         return 1.0 - beta, beta
 
     def extra_repr(self):
@@ -241,32 +253,36 @@ class TimeGate(Gate):
 
 
 class DelayedGate(Gate):
-    r"""Delayed residual (Davchev et al. 2022): :math:`(\alpha, \beta) = (1, 0)` for ``t < start_step``,
-    :math:`(1, 1)` from ``start_step`` on (the nominal runs alone for a fixed time first).
+    r"""Delayed residual (Davchev et al. 2022): the nominal runs alone for a fixed time first.
+
+    .. math::
+        \alpha = 1, \qquad \beta(t) = 1 \text{ if } t \ge t_0 \text{ else } 0,
+
+    with :math:`t_0` = ``start_step`` and :math:`t` = ``step_count``.
 
     Args:
-        start_step: first policy step at which the residual acts, ``>= 0``.
+        start_step: :math:`t_0`, the first policy step at which the residual acts, ``>= 0``.
         step_count_key: key of the ``[*B, 1]`` step counter.
 
     Raises:
         ValueError: if ``start_step < 0``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> gate = DelayedGate(start_step=40)
+        >>> td = gate(TensorDict(step_count=torch.tensor([[0], [39], [40]]), batch_size=[3]))
+        >>> td["alpha"].squeeze(-1).tolist(), td["beta"].squeeze(-1).tolist()
+        ([1.0, 1.0, 1.0], [0.0, 0.0, 1.0])
     """
 
-    def __init__(
-        self,
-        start_step: int,
-        step_count_key: str = "step_count",
-        alpha_key: str = "alpha",
-        beta_key: str = "beta",
-    ):
-        if not start_step >= 0:
-            raise ValueError(f"DelayedGate: start_step must be >= 0, got {start_step}")
+    def __init__(self, start_step: int, step_count_key="step_count", alpha_key="alpha", beta_key="beta"):
+        _expect(start_step >= 0, "start_step", ">= 0", start_step)
         super().__init__([step_count_key], alpha_key, beta_key)
         self.start_step, self.step_count_key = start_step, step_count_key
 
     def gate(self, tensordict):
-        t = require_key(tensordict, self.step_count_key, "DelayedGate")  # [*B, 1]
-        beta = (t >= self.start_step).to(torch.float32)
+        beta = (self._read(tensordict, self.step_count_key) >= self.start_step).to(torch.float32)  # [*B, 1]
         return torch.ones_like(beta), beta
 
     def extra_repr(self):

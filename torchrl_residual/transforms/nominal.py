@@ -14,7 +14,6 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs.transforms import Transform
 
 from ..geometry import check_unit_quat, pose_compose
 from ._base import StateWriter, check_spec_key, require_key, reset_mask
@@ -84,6 +83,18 @@ class ProMPNominal(StateWriter):
     Raises:
         ValueError: on a batched ProMP, inconsistent ProMP/orientation shapes, a non-unit grasp quaternion,
             out-of-range parameters, or (at spec time) a missing or mis-shaped ``interest_key``.
+
+    Examples:
+        >>> from torchrl.envs import StepCounter, TransformedEnv
+        >>> from torchrl_residual.testing import PoseLagEnv, synthetic_promp
+        >>> promp, orientation = synthetic_promp()
+        >>> nominal = ProMPNominal(promp, orientation, nominal_steps=10)
+        >>> env = TransformedEnv(PoseLagEnv(batch_size=(2,)), nominal)
+        >>> td = env.reset()
+        >>> td["nominal_pose"].shape, td["phase"].squeeze(-1).tolist()
+        (torch.Size([2, 7]), [0.0, 0.0])
+        >>> bool((td["nominal_pose"][:, :3] - td["interest_pose"][:, :3]).abs().max() < 3e-3)  # at the start
+        True
     """
 
     def __init__(
@@ -104,11 +115,11 @@ class ProMPNominal(StateWriter):
         in_distribution_key: str = "start_in_distribution",
     ):
         if not (isinstance(nominal_steps, int) and nominal_steps > 0):
-            raise ValueError(f"ProMPNominal: nominal_steps must be a positive int, got {nominal_steps!r}")
+            raise ValueError(f"nominal_steps: expected a positive int, got {nominal_steps!r}")
         if not cond_std > 0:
-            raise ValueError(f"ProMPNominal: cond_std must be > 0, got {cond_std}")
+            raise ValueError(f"cond_std: expected > 0, got {cond_std!r}")
         if not 0.0 < confidence < 1.0:
-            raise ValueError(f"ProMPNominal: confidence must be in (0, 1), got {confidence}")
+            raise ValueError(f"confidence: expected a number in (0, 1), got {confidence!r}")
         out_keys = [nominal_key, std_key, phase_key, weights_key, mahalanobis_key, in_distribution_key]
         super().__init__(in_keys=[interest_key, step_count_key], out_keys=out_keys)
         self.promp, self.orientation = promp, orientation
@@ -160,7 +171,7 @@ class ProMPNominal(StateWriter):
         self.chi2_threshold = chi2_quantile(confidence, self.dofs)
         grasp = torch.tensor([0.0, 0, 0, 1, 0, 0, 0]) if grasp is None else torch.as_tensor(grasp)
         if grasp.shape != (7,):
-            raise ValueError(f"ProMPNominal: grasp must be a pose of shape [7], got {tuple(grasp.shape)}")
+            raise ValueError(f"grasp: expected a pose of shape [7], got shape {tuple(grasp.shape)}")
         check_unit_quat(grasp[3:], "ProMPNominal: grasp")
         self.register_buffer("grasp", grasp.to(torch.float32))
         # X_TE = X_TI X_IE with X_TI = (p(z), q(z)): p_E = p(z) + R(q(z)) p_IE and q_E = q(z) ∘ q_IE depend on
@@ -330,12 +341,12 @@ class ProMPNominal(StateWriter):
         return tensordict.update(self.nominal(weights, step_count))
 
 
-class NominalPolicy(Transform):
-    """Any nominal controller as a transform: runs a ``TensorDictModule`` on reset and after every step.
+class NominalPolicy(StateWriter):
+    r"""Any nominal controller as a transform: runs a ``TensorDictModule`` on reset and after every step.
 
     The module reads observations (the env's, or those of earlier transforms) and writes ``out_key``,
     which :class:`~torchrl_residual.transforms.ResidualAction` reads as :math:`a_{nom}` (Sec. III-E: the
-    nominal :math:`\\pi_{nom}(s, t)` may be model-based, e.g. a PD or energy-based controller).
+    nominal :math:`\pi_{nom}(s, t)` may be model-based, e.g. a PD or energy-based controller).
 
     Args:
         module: a ``TensorDictModuleBase`` whose ``out_keys`` contain ``out_key``.
@@ -343,35 +354,42 @@ class NominalPolicy(Transform):
         spec: the spec of ``out_key`` without batch dims; by default inferred by running the module once on
             a zero observation (an ``Unbounded`` spec of the output's shape and dtype). The module's other
             ``out_keys`` are declared too, with inferred specs.
+
+    Raises:
+        ValueError: if ``module`` is not a ``TensorDictModuleBase`` or does not write ``out_key``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict.nn import TensorDictModule
+        >>> from torchrl.envs import TransformedEnv
+        >>> from torchrl_residual.testing import PoseLagEnv
+        >>> class PD(torch.nn.Module):
+        ...     def forward(self, ee_pose):
+        ...         return -2.0 * ee_pose[..., :3]
+        >>> nominal = NominalPolicy(TensorDictModule(PD(), ["ee_pose"], ["nominal_action"]))
+        >>> env = TransformedEnv(PoseLagEnv(batch_size=(2,)), nominal)
+        >>> env.observation_spec["nominal_action"].shape
+        torch.Size([2, 3])
     """
 
     def __init__(self, module: TensorDictModuleBase, out_key: str = "nominal_action", spec=None):
         if not isinstance(module, TensorDictModuleBase):
-            raise ValueError(f"NominalPolicy: module must be a TensorDictModule, got {type(module).__name__}")
+            raise ValueError(f"module: expected a TensorDictModule, got {type(module).__name__}")
         if out_key not in module.out_keys:
             raise ValueError(
-                f"NominalPolicy: out_key {out_key!r} is not among the module's out_keys {module.out_keys}"
+                f"out_key: expected one of the module's out_keys {module.out_keys}, got {out_key!r}"
             )
         super().__init__(in_keys=list(module.in_keys), out_keys=list(module.out_keys))
         self.module, self.out_key, self._spec = module, out_key, spec
 
-    def _run(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _write(self, tensordict: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
             return self.module(tensordict)
-
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return self._run(next_tensordict)
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        return self._run(tensordict_reset)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return self._run(tensordict)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for key in self.module.in_keys:
             check_spec_key(observation_spec, key, "NominalPolicy")
-        fake = self._run(observation_spec.zero())
+        fake = self._write(observation_spec.zero())
         for key in self.module.out_keys:  # every output of the module is an observation
             out = fake.get(key)
             observation_spec[key] = Unbounded(out.shape, dtype=out.dtype, device=observation_spec.device)
