@@ -6,9 +6,8 @@ above its inserted pose in the pocket formed by the blue (target, frame T) and g
 controller (Sec. III-A), which runs at 1 kHz: in :meth:`UbongoInsertion.before_substep` under a plain
 ``composer.Environment`` (the Python loop, one hook call per tick), or in one native call per policy step
 (:meth:`UbongoInsertion.control_step`) under :class:`~torchrl_residual.envs.environment.UbongoEnvironment`,
-which the TorchRL env uses. After
-``max_steps`` policy steps (100) the episode is truncated; it terminates with success when the red shape is
-within 5 mm and 5 degrees of its inserted pose.
+which the TorchRL env uses. After ``max_steps`` policy steps (100) the episode is truncated; it terminates
+with success when the red shape is within 5 mm and 5 degrees of its inserted pose.
 
 Frames: the controller works in MuJoCo's world frame W; actions and observations are in T, fixed in the world
 (``X_WT`` from the board's ``target_site``). The grasp ``X_IE`` the model holds is the *true* one; the nominal
@@ -42,7 +41,9 @@ __all__ = ["UbongoInsertion", "pose_reward"]
 _POSE_DIM = 7
 
 
-def pose_reward(interest_pose_t, goal_pose, w_p: float, w_q: float):
+def pose_reward(
+    interest_pose_t: torch.Tensor | np.ndarray, goal_pose: torch.Tensor | np.ndarray, w_p: float, w_q: float
+) -> torch.Tensor | np.ndarray:
     """The paper's dense reward (Sec. IV-A) on the interest object's pose in T, batched ``[*B, 7] -> [*B]``.
 
     .. math::
@@ -63,8 +64,10 @@ def pose_reward(interest_pose_t, goal_pose, w_p: float, w_q: float):
         >>> round(float(pose_reward(pose, goal, w_p=100.0, w_q=50.0)), 9)
         -3.0
     """
-    is_torch = isinstance(interest_pose_t, torch.Tensor) or isinstance(goal_pose, torch.Tensor)
-    quat_angle = geo.quat_angle if is_torch else poses.quat_angle
+    quat_angle = poses.quat_angle
+    if isinstance(interest_pose_t, torch.Tensor) or isinstance(goal_pose, torch.Tensor):
+        interest_pose_t, goal_pose = torch.as_tensor(interest_pose_t), torch.as_tensor(goal_pose)
+        quat_angle = geo.quat_angle
     pos_err = abs(goal_pose[..., :3] - interest_pose_t[..., :3]).sum(-1)  # [*B]
     rot_err = quat_angle(goal_pose[..., 3:], interest_pose_t[..., 3:])  # [*B]
     return -w_p * pos_err - w_q * rot_err
@@ -80,6 +83,16 @@ class UbongoInsertion(composer.Task):
     its quaternion normalised; a non-finite action raises ``ValueError`` naming ``action``. Observables:
     ``ee_pose`` (TCP in T, the paper's state), ``interest_pose`` (I in T through the assumed grasp),
     ``step_count``, ``success``, ``unstable``.
+
+    Examples:
+        >>> from dm_control import composer
+        >>> from torchrl_residual.envs import UbongoEnvConfig, UbongoInsertion
+        >>> task = UbongoInsertion(UbongoEnvConfig(max_steps=3, control_loop="python"))
+        >>> env = composer.Environment(task, strip_singleton_obs_buffer_dim=True)
+        >>> timestep = env.reset()
+        >>> timestep = env.step(timestep.observation["ee_pose"])  # 100 ticks of before_substep
+        >>> task.step_count, task.success, timestep.reward < 0
+        (1, False, True)
     """
 
     def __init__(self, config: UbongoEnvConfig | None = None):
