@@ -67,6 +67,9 @@ class PoseLagEnv(EnvBase):
         goal_tolerance: the episode terminates when the interest object is that close (m) to the origin;
             ``0`` disables termination.
         workspace: half-width (m) of the position bounds of the action.
+        bias: a constant offset (m, ``[3]``) of the position the end-effector settles at from the commanded
+            one, ``p <- p + lag (p_des + bias - p)``: a systematic tracking error (like a steady pull on a
+            compliant arm) that the nominal does not know about and a residual can correct.
         dtype: float dtype of the observations and action (float64 to exercise ``DoubleToFloat``).
     """
 
@@ -82,6 +85,7 @@ class PoseLagEnv(EnvBase):
         grasp: torch.Tensor | None = None,
         goal_tolerance: float = 0.0,
         workspace: float = 0.5,
+        bias: Sequence[float] = (0.0, 0.0, 0.0),
         dtype: torch.dtype = torch.float32,
         seed: int | None = 0,
     ):
@@ -97,6 +101,7 @@ class PoseLagEnv(EnvBase):
         self.register_buffer("grasp", grasp.to(dtype))
         self.register_buffer("start_low", torch.as_tensor(start_low, dtype=dtype))
         self.register_buffer("start_high", torch.as_tensor(start_high, dtype=dtype))
+        self.register_buffer("bias", torch.as_tensor(bias, dtype=dtype).reshape(3))
         self.lag, self.goal_tolerance, self.dtype_ = lag, goal_tolerance, dtype
         self._make_specs(workspace, dtype)
         self.rng = torch.Generator()
@@ -137,7 +142,7 @@ class PoseLagEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         ee_pose = tensordict.get("ee_pose")  # [*B, 7]
         target = tensordict.get("action").to(ee_pose.dtype)  # [*B, 7]
-        pos = ee_pose[..., :3] + self.lag * (target[..., :3] - ee_pose[..., :3])
+        pos = ee_pose[..., :3] + self.lag * (target[..., :3] + self.bias - ee_pose[..., :3])
         quat = quat_slerp(ee_pose[..., 3:], quat_normalize(target[..., 3:]), self.lag)
         ee_pose = torch.cat([pos, quat], -1)
         interest = self._interest(ee_pose)

@@ -46,6 +46,9 @@ __all__ = [
     "VideoConfig",
     "LoggerConfig",
     "SACConfig",
+    "TargetConfig",
+    "DirectionalConfig",
+    "SACDirectionalConfig",
     "AGENT_CONFIGS",
     "bounded",
     "one_of",
@@ -208,8 +211,48 @@ class SACConfig:
         return errors
 
 
+@dataclass
+class TargetConfig:
+    """The directional target of a step (:func:`~torchrl_residual.training.directional.directional_target`):
+    the set-point the env received, moved by ``gain`` times the end-effector's pose error to ``reference``
+    ``lead`` steps later, mapped back through the gate's composition to a residual."""
+
+    reference: str = one_of("nominal", ("nominal", "goal"))
+    lead: int = bounded(3, ge=0)  # d: policy steps between a set-point change and the pose error it answers
+    gain_pos: float = bounded(0.5, gt=0.0)  # L: set-point metres per metre of position error
+    gain_rot: float = bounded(0.5, gt=0.0)  # L: set-point radians per radian of orientation error
+    keep_episodes: int = bounded(20, ge=1)  # the targets of the last N episodes are regressed on
+
+
+@dataclass
+class DirectionalConfig:
+    """The directional residual learner: a feedback policy regressed onto the directional targets of the
+    last episodes, exploring with Gaussian noise on the residual."""
+
+    name: str = "directional"
+    hidden: list[int] = _widths(128, 128)
+    lr: float = bounded(1e-3, gt=0.0)  # Adam
+    updates_per_episode: int = bounded(200, ge=1)
+    batch_size: int = bounded(256, ge=1)
+    noise: float = bounded(0.1, ge=0.0)  # std of the exploration noise on the residual in [-1, 1]
+    target: TargetConfig = field(default_factory=TargetConfig)
+
+
+@dataclass
+class SACDirectionalConfig(SACConfig):
+    """The paper's SAC with the directional term ``weight ||tanh(loc(s)) - a*(s)||^2`` in the actor loss."""
+
+    name: str = "sac_directional"
+    weight: float = bounded(10.0, ge=0.0)  # lambda
+    target: TargetConfig = field(default_factory=TargetConfig)
+
+
 #: The learner configurations by ``agent.name``.
-AGENT_CONFIGS: dict[str, type] = {"sac": SACConfig}
+AGENT_CONFIGS: dict[str, type] = {
+    "sac": SACConfig,
+    "directional": DirectionalConfig,
+    "sac_directional": SACDirectionalConfig,
+}
 
 
 @dataclass
@@ -229,7 +272,7 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     adaptation: AdaptationConfig = field(default_factory=AdaptationConfig)
     env: EnvSelection = field(default_factory=EnvSelection)
-    agent: Any = field(default_factory=SACConfig)
+    agent: Any = None  # the learner's dataclass (AGENT_CONFIGS), chosen by agent.name
     logger: LoggerConfig = field(default_factory=LoggerConfig)
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Protocol
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
@@ -36,10 +37,20 @@ class Learner(Protocol):
 
 def make_learner(cfg: TrainConfig, env: EnvBase) -> Learner:
     """The learner of ``cfg.agent`` for the residual training env ``env``."""
-    from .sac import SACLearner
+    from .directional import DirectionalLearner
+    from .envs import goal_frames, innermost_env
+    from .sac import SACDirectionalLearner, SACLearner
 
     obs_dim = env.observation_spec["observation"].shape[-1]
     action_spec = env.full_action_spec_unbatched["action"]
     if cfg.agent.name == "sac":
         return SACLearner(cfg.agent, obs_dim, action_spec, capacity=cfg.total_frames)
+    res, base = cfg.residual, innermost_env(env)
+    max_delta = torch.tensor([res.max_delta_pos] * 3 + [res.max_delta_rot] * 3)
+    grasp = getattr(base, "grasp_pose", getattr(base, "grasp", None))
+    _, ee_goal, _ = goal_frames(base, grasp, res.obs_position_scale, res.obs_orientation_scale)
+    if cfg.agent.name == "directional":
+        return DirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, ee_goal)
+    if cfg.agent.name == "sac_directional":
+        return SACDirectionalLearner(cfg.agent, obs_dim, action_spec, cfg.total_frames, max_delta, ee_goal)
     raise ValueError(f"agent.name: no learner {cfg.agent.name!r}")

@@ -24,10 +24,11 @@ from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
-from .config import SACConfig
+from .config import SACConfig, SACDirectionalConfig
+from .directional import DirectionalTargets
 from .replay import make_replay_buffer, prepare_for_replay
 
-__all__ = ["make_sac_modules", "make_loss", "SACLearner"]
+__all__ = ["make_sac_modules", "make_loss", "SACLearner", "SACDirectionalLearner"]
 
 #: Lower bound of the policy's standard deviation (before the tanh).
 SCALE_LB = 1e-4
@@ -157,10 +158,18 @@ class SACLearner:
     def init_random_frames(self) -> int:
         return self.cfg.init_random_frames
 
+    def actor_loss_extra(self) -> torch.Tensor | None:
+        """A term added to the actor's loss (none for the paper's SAC)."""
+        return None
+
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One SAC update on a replay batch; returns the detached losses, ``alpha`` and ``entropy``."""
         out = self.loss(batch)
         total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
+        extra = self.actor_loss_extra()
+        if extra is not None:
+            total = total + extra
+            out.set("loss_directional", extra)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.optimizer.step()
@@ -194,3 +203,48 @@ class SACLearner:
         if state.get("replay") is not None:
             self.replay.load_state_dict(state["replay"])
         self.updates = state["updates"]
+
+
+class SACDirectionalLearner(SACLearner):
+    r"""The paper's SAC with the directional target in the actor's loss (in the spirit of TD3+BC):
+
+    .. math::
+        \mathcal L_\pi = \mathcal L_\pi^{SAC} + \lambda\, \mathbb E_{s \sim \mathcal D^*}
+        \lVert \tanh(\mu(s)) - a^*(s) \rVert^2,
+
+    with :math:`a^*` the directional targets of the last episodes
+    (:class:`~torchrl_residual.training.directional.DirectionalTargets`) and :math:`\mu` the actor's mean.
+    The term supplies the action gradient the critic cannot; SAC's losses and replay are unchanged.
+
+    Args:
+        cfg: SAC's config plus ``weight`` (lambda) and the ``target``.
+        obs_dim, action_spec, capacity: as :class:`SACLearner`.
+        max_delta: the residual range per axis ``[6]``.
+        ee_goal: the end-effector's goal pose ``[7]``.
+    """
+
+    def __init__(self, cfg: SACDirectionalConfig, obs_dim: int, action_spec: TensorSpec, capacity: int,
+                 max_delta: torch.Tensor, ee_goal: torch.Tensor):  # fmt: skip
+        super().__init__(cfg, obs_dim, action_spec, capacity)
+        self.targets = DirectionalTargets(cfg.target, max_delta, ee_goal)
+
+    def actor_loss_extra(self) -> torch.Tensor | None:
+        if len(self.targets) == 0 or self.cfg.weight == 0:
+            return None
+        batch = self.targets.sample(self.cfg.batch_size)
+        loc = self.actor.module[0](batch.select("observation"))["loc"]  # [N, 6], the actor's mean
+        return self.cfg.weight * (torch.tanh(loc) - batch["target"]).pow(2).sum(-1).mean()
+
+    def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
+        self.targets.add(data)
+        return super().learn(data, frames)
+
+    def state_dict(self, keep_replay: bool = True) -> dict:
+        state = super().state_dict(keep_replay)
+        state["targets"] = self.targets.state_dict() if keep_replay else None
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        super().load_state_dict(state)
+        if state.get("targets") is not None:
+            self.targets.load_state_dict(state["targets"])

@@ -1,0 +1,243 @@
+"""The directional residual learner: its target on crafted episodes, learning on the toy env, config."""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+from torchrl_residual.geometry import axis_angle_to_quat
+from torchrl_residual.training import train, validate_config
+from torchrl_residual.training.config import SACDirectionalConfig, TargetConfig
+from torchrl_residual.training.directional import DirectionalTargets, directional_target
+from torchrl_residual.training.sac import SACDirectionalLearner
+
+IDENTITY_Q = torch.tensor([1.0, 0, 0, 0])
+MAX_DELTA = torch.tensor([0.01] * 3 + [0.1] * 3)
+GAIN = torch.tensor([0.5] * 3 + [0.5] * 3)
+
+
+def _pose(p, q=IDENTITY_Q):
+    return torch.cat([torch.as_tensor(p, dtype=torch.float32), q])
+
+
+def _episode(ee, setpoint, nominal, alpha, beta):
+    """Arrays of directional_target for T steps: ee [T + 1] poses, the others [T]."""
+    T = len(setpoint)
+    return {
+        "action": torch.zeros(T, 6),
+        "setpoint": torch.stack(setpoint),
+        "ee": torch.stack(ee),
+        "nominal": torch.stack(nominal),
+        "alpha": torch.tensor(alpha, dtype=torch.float32).reshape(T, 1),
+        "beta": torch.tensor(beta, dtype=torch.float32).reshape(T, 1),
+    }
+
+
+def test_target_with_the_nominal_kept_is_the_set_point_offset_plus_the_scaled_error():
+    # alpha = beta = 1: the set-point was the nominal n plus 4 mm of residual in x (a = 0.4)
+    n = _pose([0.0, 0.0, 0.1])
+    ep = _episode(
+        ee=[_pose([-0.004, 0.002, 0.1]), _pose([-0.002, 0.002, 0.1]), _pose([-0.001, 0.001, 0.1])],
+        setpoint=[_pose([0.004, 0.0, 0.1]), _pose([0.004, 0.0, 0.1])],
+        nominal=[n, n],
+        alpha=[1.0, 1.0],
+        beta=[1.0, 1.0],
+    )
+    target, weight = directional_target(
+        **ep, reference=torch.stack([n] * 3), gain=GAIN, max_delta=MAX_DELTA, lead=1
+    )
+    # e_{t+1} = n - c_{t+1}: (0.002, -0.002, 0) at t = 0, (0.001, -0.001, 0) at t = 1 (the last pose)
+    # a* = (0.004 + 0.5 e) / 0.01
+    torch.testing.assert_close(target[0], torch.tensor([0.5, -0.1, 0.0, 0, 0, 0]))
+    torch.testing.assert_close(target[1], torch.tensor([0.45, -0.05, 0.0, 0, 0, 0]))
+    torch.testing.assert_close(weight, torch.ones(2))
+
+
+def test_target_without_the_nominal_starts_from_the_current_pose_and_beta_scales_it():
+    # alpha = 0 (the residual acts alone): the set-point is c + beta dp; beta = 0.5, and one closed step
+    c0, c1 = _pose([0.01, 0.0, 0.05]), _pose([0.012, 0.0, 0.05])
+    ep = _episode(
+        ee=[c0, c1, c1],
+        setpoint=[_pose([0.012, 0.0, 0.05]), _pose([0.02, 0.0, 0.05])],
+        nominal=[_pose([0.5, 0.5, 0.5])] * 2,  # ignored where alpha = 0
+        alpha=[0.0, 0.0],
+        beta=[0.5, 0.0],
+    )
+    goal = _pose([0.0, 0.0, 0.05])
+    target, weight = directional_target(
+        **ep, reference=goal.expand(3, 7), gain=GAIN, max_delta=MAX_DELTA, lead=0
+    )
+    # t = 0: s* = 0.012 + 0.5 (0 - 0.01) = 0.007; dp = (0.007 - 0.01) / 0.5 = -0.006 -> a* = -0.6
+    torch.testing.assert_close(target[0, :3], torch.tensor([-0.6, 0.0, 0.0]))
+    assert weight.tolist() == [0.5, 0.0]  # beta = 0: the residual did not reach the env
+
+
+def test_target_rotates_back_towards_the_reference_and_clips():
+    theta = 0.04
+    tilted = axis_angle_to_quat(torch.tensor([0.0, 0.0, theta]))  # the end-effector is turned by +theta
+    ep = _episode(
+        ee=[_pose([0, 0, 0.1], tilted)] * 2,
+        setpoint=[_pose([0, 0, 0.1])],
+        nominal=[_pose([0, 0, 0.1])],
+        alpha=[1.0],
+        beta=[1.0],
+    )
+    reference = _pose([0, 0, 0.1]).expand(2, 7)
+    target, _ = directional_target(**ep, reference=reference, gain=GAIN, max_delta=MAX_DELTA, lead=1)
+    torch.testing.assert_close(target[0, 3:], torch.tensor([0.0, 0.0, -0.5 * theta / 0.1]))  # -0.2
+    far = _pose([0.1, 0, 0.1]).expand(2, 7)  # 10 cm away: the target saturates at the residual's box
+    target, _ = directional_target(**ep, reference=far, gain=GAIN, max_delta=MAX_DELTA, lead=1)
+    assert target[0, 0] == 1.0
+
+
+def test_targets_are_stored_per_finished_episode_across_collector_batches():
+    store = DirectionalTargets(TargetConfig(keep_episodes=2), MAX_DELTA, _pose([0, 0, 0]))
+
+    def batch(T, done_at):
+        done = torch.zeros(T, 1, dtype=torch.bool)
+        for i in done_at:
+            done[i] = True
+        poses = _pose([0, 0, 0.1]).expand(T, 7)
+        return TensorDict(
+            {
+                "observation": torch.arange(T, dtype=torch.float32).unsqueeze(-1),
+                "action": torch.zeros(T, 6),
+                "ee_pose": poses,
+                "nominal_pose": poses,
+                "alpha": torch.ones(T, 1),
+                "beta": torch.ones(T, 1),
+                "next": {"ee_pose": poses, "nominal_pose": poses, "env_action": poses, "done": done},
+            },
+            [T],
+        )
+
+    assert store.add(batch(5, [])) == 0 and len(store) == 0 and store.open.shape[0] == 5
+    assert store.add(batch(5, [2, 4])) == 2  # the first episode had 8 steps, the second 2
+    assert [e.shape[0] for e in store.episodes] == [8, 2] and store.open is None
+    store.add(batch(3, [2]))
+    assert [e.shape[0] for e in store.episodes] == [2, 3]  # keep_episodes = 2: the oldest left
+    restored = DirectionalTargets(TargetConfig(keep_episodes=2), MAX_DELTA, _pose([0, 0, 0]))
+    restored.load_state_dict(store.state_dict())
+    assert len(restored) == 5 and restored.sample(4).shape == (4,)
+
+
+def test_sac_actor_term_pulls_the_mean_towards_the_targets():
+    torch.manual_seed(0)
+    cfg = SACDirectionalConfig(weight=100.0, batch_size=32, init_random_frames=0)
+    learner = SACDirectionalLearner(cfg, 3, Bounded(-1.0, 1.0, shape=(6,)), 1000, MAX_DELTA, _pose([0, 0, 0]))
+    obs = torch.randn(64, 3)
+    target = torch.full((64, 6), 0.5)
+    learner.targets.episodes.append(
+        TensorDict(observation=obs, target=target, weight=torch.ones(64), batch_size=[64])
+    )
+    replay = TensorDict(
+        {
+            "observation": obs,
+            "action": torch.zeros(64, 6),
+            "next": {
+                "observation": obs,
+                "reward": torch.zeros(64, 1),
+                "done": torch.zeros(64, 1, dtype=torch.bool),
+                "terminated": torch.zeros(64, 1, dtype=torch.bool),
+            },
+        },
+        [64],
+    )
+    learner.replay.extend(replay)
+
+    def mean_action():
+        return torch.tanh(learner.actor.module[0](TensorDict(observation=obs, batch_size=[64]))["loc"]).mean()
+
+    before = mean_action()
+    for _ in range(50):
+        out = learner.update(learner.replay.sample())
+    assert torch.isfinite(out["loss_directional"]) and abs(before) < 0.01
+    assert mean_action() > 0.3  # towards 0.5, against SAC's own pull (no reward signal here)
+
+
+TOY = [
+    "env=toy",
+    "+env.config.bias=[0.004,-0.004,0.0]",  # a systematic 5.7 mm tracking error the nominal does not know
+    "env.config.goal_tolerance=0.003",
+    "logger=none",
+    "progress=false",
+    "residual.nominal_steps=15",
+    "adaptation=always",
+    "eval.episodes=5",
+    "eval.every_frames=100",
+    "checkpoint.every_frames=0",
+]
+
+
+def _cfg(*overrides):
+    from test_training import _cfg as compose
+
+    return compose(*overrides)
+
+
+def _rows(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_learns_the_toy_tracking_error_within_a_few_episodes(tmp_path):
+    summary = train(_cfg("agent=directional", *TOY, "total_frames=300"), tmp_path)
+    rows = _rows(tmp_path / "metrics.csv")
+    assert float(rows[0]["eval/success_rate"]) == 0.0  # the nominal misses by the bias
+    assert summary["eval/success_rate"] >= 0.8 and summary["episodes"] <= 20
+    assert float(rows[-1]["train/stored_targets"]) > 0
+
+
+def test_same_seed_same_run(tmp_path):
+    a = train(_cfg("agent=directional", *TOY, "total_frames=200", "seed=2"), tmp_path / "a")
+    b = train(_cfg("agent=directional", *TOY, "total_frames=200", "seed=2"), tmp_path / "b")
+    ra, rb = _rows(tmp_path / "a" / "metrics.csv"), _rows(tmp_path / "b" / "metrics.csv")
+    assert ra == rb and a["eval/return"] == b["eval/return"]
+    assert ra[-1]["train/loss_directional"] not in ("", None)
+
+
+def test_resume_continues_the_learner_and_its_targets(tmp_path):
+    first = train(
+        _cfg("agent=directional", *TOY, "total_frames=200", "checkpoint.every_frames=100"), tmp_path
+    )
+    assert first["frames"] == 200
+    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    assert len(state["learner"]["targets"]["episodes"]) > 0
+    resumed = train(
+        _cfg("agent=directional", *TOY, "total_frames=400", "checkpoint.every_frames=100", "resume=true"),
+        tmp_path,
+    )
+    frames = [int(r["frames"]) for r in _rows(tmp_path / "metrics.csv")]
+    assert frames == sorted(set(frames)) and frames[0] == 0 and frames[-1] == 400
+    assert resumed["episodes"] > first["episodes"] and resumed["eval/success_rate"] >= 0.8
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("agent.target.gain_pos=0", "agent.target.gain_pos"),
+        ("agent.target.gain_rot=-1", "agent.target.gain_rot"),
+        ("agent.target.lead=-1", "agent.target.lead"),
+        ("agent.target.reference=ahead", "agent.target.reference"),
+        ("agent.target.keep_episodes=0", "agent.target.keep_episodes"),
+        ("agent.noise=-0.1", "agent.noise"),
+        ("agent.hidden=[]", "agent.hidden"),
+        ("agent.lr=0", "agent.lr"),
+    ],
+)
+def test_bad_values_name_the_key(override, key):
+    with pytest.raises(ValueError, match=f"^{key}:"):
+        validate_config(_cfg("agent=directional", override))
+
+
+def test_sac_directional_config_extends_the_papers_sac():
+    cfg = validate_config(_cfg("agent=sac_directional"))
+    assert cfg.agent.gamma == 0.99 and cfg.agent.lr == 3e-4 and cfg.agent.weight == 10.0
+    assert cfg.agent.target.lead == 3 and math.isclose(cfg.agent.target.gain_pos, 0.5)
+    with pytest.raises(ValueError, match=r"^agent\.weight:"):
+        validate_config(_cfg("agent=sac_directional", "agent.weight=-1"))

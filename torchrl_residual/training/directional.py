@@ -1,0 +1,240 @@
+r"""Residual learning from the directional task error: targets, the episode store and the learner.
+
+SAC learns the residual from the scalar return, in which one 0.1 s decision moves about 0.1 % of Q
+(``docs/training-notes.md``). The env observes more than that at every step: the end-effector's pose error
+to where it should be, a direction. The impedance controller supplies the prior that turns it into a
+correction: shifting the set-point moves the end-effector's equilibrium by about that shift. So each gated
+step :math:`t` of a finished episode gets a *directional target*: the set-point :math:`s_t` the env received,
+moved by the pose error :math:`e_{t+d}` that remained :math:`d` steps later (the controller's lag),
+
+.. math::
+    s^*_{p,t} = s_{p,t} + L_p\, e_{p,t+d}, \qquad s^*_{q,t} = \exp(L_r\, e_{r,t+d}) \circ s_{q,t},
+    \qquad e_{t+d} = (r_p - c_p,\; r_q \ominus c_q)_{t+d},
+
+with :math:`c` the end-effector pose and :math:`r` the reference (the nominal pose or the goal), mapped
+back through the gate's composition (:class:`~torchrl_residual.transforms.PoseComposition`,
+:math:`p = c_p + \alpha (n_p - c_p) + \beta \Delta p`, :math:`q = \exp(\beta \Delta\nu) \circ
+\mathrm{slerp}(c_q, n_q, \alpha)`) at the step's own :math:`c_t, n_t, \alpha_t, \beta_t`. Where
+:math:`\alpha = 1` this is :math:`a^* = a + L e / (\beta \Delta_{max})`; where :math:`\alpha = 0` (the
+distance gate near the goal) the set-point is measured from the current pose. A policy regressed onto
+these targets is an iterative learning controller in the state: its fixed point leaves no error.
+
+:class:`DirectionalLearner` regresses a feedback policy ``pi(observation)`` onto the targets of the last
+episodes; :class:`~torchrl_residual.training.sac.SACDirectionalLearner` adds the same targets to SAC's
+actor loss.
+"""
+
+from __future__ import annotations
+
+import collections
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torch import nn
+from torchrl.data import TensorSpec
+from torchrl.modules import MLP, AdditiveGaussianModule
+
+from torchrl_residual.geometry import (
+    axis_angle_to_quat,
+    quat_difference,
+    quat_multiply,
+    quat_normalize,
+    quat_slerp,
+)
+
+from .config import DirectionalConfig, TargetConfig
+
+__all__ = ["directional_target", "DirectionalTargets", "DirectionalLearner"]
+
+#: What an episode's targets are computed from.
+_EPISODE_KEYS = ("observation", "action", "ee_pose", "nominal_pose", "alpha", "beta", ("next", "ee_pose"),
+                 ("next", "nominal_pose"), ("next", "env_action"), ("next", "done"))  # fmt: skip
+
+
+def directional_target(
+    action: torch.Tensor,
+    setpoint: torch.Tensor,
+    ee: torch.Tensor,
+    reference: torch.Tensor,
+    nominal: torch.Tensor,
+    alpha: torch.Tensor,
+    beta: torch.Tensor,
+    gain: torch.Tensor,
+    max_delta: torch.Tensor,
+    lead: int,
+    beta_min: float = 1e-3,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The directional targets ``a* [T, 6]`` of one episode and their weights ``beta [T]`` (module doc).
+
+    Args:
+        action: the executed residual ``[T, 6]`` in ``[-1, 1]`` (only its shape is read).
+        setpoint: the pose the env received at each step ``[T, 7]`` (``("next", "env_action")``).
+        ee: the end-effector pose before each step and after the last ``[T + 1, 7]``.
+        reference: where the end-effector should be ``[T + 1, 7]``.
+        nominal: the nominal pose the composition used ``[T, 7]``.
+        alpha, beta: the gate's adaptation parameters ``[T, 1]``.
+        gain: ``L`` per axis ``[6]`` (position, rotation vector).
+        max_delta: the residual range per axis ``[6]`` (metres, radians).
+        lead: ``d >= 0``; errors past the episode's end are read at its last pose.
+        beta_min: steps with ``beta <= beta_min`` get weight 0 (the residual does not reach the env).
+
+    Returns:
+        ``(target [T, 6], weight [T])``; targets are clipped to ``[-1, 1]``.
+    """
+    T = action.shape[0]
+    later = (torch.arange(T) + lead).clamp(max=ee.shape[0] - 1)  # [T]
+    c_d, r_d = ee[later], reference[later]  # [T, 7]
+    e_p = r_d[:, :3] - c_d[:, :3]  # [T, 3]
+    e_r = quat_difference(quat_normalize(r_d[:, 3:]), quat_normalize(c_d[:, 3:]))  # [T, 3], r_q ⊖ c_q
+    s_p = setpoint[:, :3] + gain[:3] * e_p  # [T, 3]
+    s_q = quat_multiply(axis_angle_to_quat(gain[3:] * e_r), quat_normalize(setpoint[:, 3:]))  # [T, 4]
+    c = ee[:T]  # [T, 7]
+    base_p = c[:, :3] + alpha * (nominal[:, :3] - c[:, :3])  # [T, 3]
+    base_q = quat_slerp(quat_normalize(c[:, 3:]), quat_normalize(nominal[:, 3:]), alpha)  # [T, 4]
+    b = beta.clamp(min=beta_min)  # [T, 1]
+    delta = torch.cat([(s_p - base_p) / b, quat_difference(s_q, base_q) / b], -1)  # [T, 6]
+    weight = torch.where(beta.reshape(-1) > beta_min, beta.reshape(-1), torch.zeros(()))  # [T]
+    return (delta / max_delta).clamp(-1.0, 1.0), weight
+
+
+class DirectionalTargets:
+    """The directional targets of the last ``cfg.keep_episodes`` episodes, built from collected batches.
+
+    :meth:`add` takes the collector's batches ``[T]`` (one env) as they come; steps of an unfinished episode
+    wait until it ends. Each finished episode contributes its gated steps as ``observation``, ``target``
+    and ``weight``. The state (for checkpoints) holds the finished episodes only: a resumed run starts a
+    new episode.
+
+    Args:
+        cfg: the target's reference, lead, gains and memory.
+        max_delta: the residual range per axis ``[6]``.
+        ee_goal: the end-effector's goal pose ``[7]`` (for ``reference="goal"``).
+    """
+
+    def __init__(self, cfg: TargetConfig, max_delta: torch.Tensor, ee_goal: torch.Tensor):
+        self.cfg, self.max_delta, self.ee_goal = cfg, max_delta, ee_goal
+        self.gain = torch.tensor([cfg.gain_pos] * 3 + [cfg.gain_rot] * 3)
+        self.episodes: collections.deque[TensorDictBase] = collections.deque(maxlen=cfg.keep_episodes)
+        self.open: TensorDictBase | None = None  # the steps of the episode still running
+
+    def episode_targets(self, episode: TensorDictBase) -> TensorDictBase:
+        """``observation``, ``target`` and ``weight`` of the gated steps of one finished episode ``[T]``."""
+        ee = torch.cat([episode["ee_pose"], episode["next", "ee_pose"][-1:]])  # [T + 1, 7]
+        nominal = episode["nominal_pose"]  # [T, 7]
+        if self.cfg.reference == "goal":
+            reference = self.ee_goal.expand_as(ee)  # [T + 1, 7]
+        else:
+            reference = torch.cat([nominal, episode["next", "nominal_pose"][-1:]])  # [T + 1, 7]
+        target, weight = directional_target(
+            episode["action"],
+            episode["next", "env_action"],
+            ee,
+            reference,
+            nominal,
+            episode["alpha"],
+            episode["beta"],
+            self.gain,
+            self.max_delta,
+            self.cfg.lead,
+        )
+        gated = weight > 0
+        return TensorDict(
+            {"observation": episode["observation"][gated], "target": target[gated], "weight": weight[gated]},
+            batch_size=[int(gated.sum())],
+        )
+
+    def add(self, data: TensorDictBase) -> int:
+        """Split ``data [T]`` at its episode ends, store each finished episode's targets; returns how many."""
+        data = data.select(*_EPISODE_KEYS)
+        steps = data if self.open is None else torch.cat([self.open, data])
+        ends = steps["next", "done"].reshape(-1).nonzero().reshape(-1).tolist()
+        start = 0
+        for end in ends:
+            self.episodes.append(self.episode_targets(steps[start : end + 1]))
+            start = end + 1
+        self.open = steps[start:] if start < steps.shape[0] else None
+        return len(ends)
+
+    def sample(self, batch_size: int) -> TensorDictBase:
+        """A uniform batch of stored targets (from torch's global generator)."""
+        stored = torch.cat(list(self.episodes))
+        return stored[torch.randint(0, stored.shape[0], (batch_size,))]
+
+    def __len__(self) -> int:
+        return sum(e.shape[0] for e in self.episodes)
+
+    def state_dict(self) -> dict:
+        return {"episodes": list(self.episodes)}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.episodes = collections.deque(state["episodes"], maxlen=self.cfg.keep_episodes)
+        self.open = None
+
+
+class _TanhMLP(nn.Module):
+    def __init__(self, obs_dim: int, act_dim: int, hidden: list[int]):
+        super().__init__()
+        self.mlp = MLP(in_features=obs_dim, out_features=act_dim, num_cells=hidden, activation_class=nn.ReLU)
+        with torch.no_grad():  # the zero residual at the start: the nominal
+            self.mlp[-1].weight.zero_()
+            self.mlp[-1].bias.zero_()
+
+    def forward(self, observation: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.mlp(observation))  # [*B, A] in (-1, 1)
+
+
+class DirectionalLearner:
+    """A feedback residual ``pi(observation)`` regressed onto the directional targets of the last episodes.
+
+    After each finished episode, ``cfg.updates_per_episode`` Adam steps on batches of the stored targets
+    minimise ``mean(weight * ||pi(s) - a*||^2)``. The collector's policy adds Gaussian noise of std
+    ``cfg.noise`` (TorchRL's :class:`~torchrl.modules.AdditiveGaussianModule`, clipped to the residual box);
+    the evaluation runs ``pi`` itself.
+
+    Args:
+        cfg: the learner's config.
+        obs_dim: the width of the agent's ``observation``.
+        action_spec: the residual action spec (``[-1, 1]^6``).
+        max_delta: the residual range per axis ``[6]`` (metres, radians).
+        ee_goal: the end-effector's goal pose ``[7]``.
+    """
+
+    init_random_frames = 0
+
+    def __init__(self, cfg: DirectionalConfig, obs_dim: int, action_spec: TensorSpec, max_delta, ee_goal):
+        self.cfg = cfg
+        act_dim = action_spec.shape[-1]
+        self.actor = TensorDictModule(_TanhMLP(obs_dim, act_dim, cfg.hidden), ["observation"], ["action"])
+        noise = AdditiveGaussianModule(action_spec, sigma_init=cfg.noise, sigma_end=cfg.noise, safe=True)
+        self.policy = TensorDictSequential(self.actor, noise)
+        self.eval_policy = self.actor
+        self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.targets = DirectionalTargets(cfg.target, max_delta, ee_goal)
+
+    def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
+        """Store the targets of the episodes ``data [T]`` finishes, then regress once per finished episode."""
+        finished = self.targets.add(data)
+        if finished == 0 or len(self.targets) == 0:
+            return {}
+        for _ in range(finished * self.cfg.updates_per_episode):
+            batch = self.targets.sample(self.cfg.batch_size)
+            error = self.actor.module(batch["observation"]) - batch["target"]  # [N, 6]
+            loss = (batch["weight"] * error.pow(2).sum(-1)).mean()
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            self.optimizer.step()
+        return {"loss_directional": loss.item(), "stored_targets": float(len(self.targets))}
+
+    def state_dict(self, keep_replay: bool = True) -> dict:
+        return {
+            "actor": self.actor.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "targets": self.targets.state_dict() if keep_replay else None,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if state.get("targets") is not None:
+            self.targets.load_state_dict(state["targets"])
