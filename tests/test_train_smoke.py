@@ -79,6 +79,14 @@ def test_fast_smoke_always_on_toy(tmp_path):
     for key in ("train/loss_actor", "train/loss_qvalue", "train/alpha", "train/beta_mean"):
         assert rows[-1][key] not in ("", None), key
     assert float(rows[-1]["train/beta_mean"]) == 1.0  # the always-on gate
+    episodes = _rows(tmp_path / "episodes.csv")  # one row per training episode
+    assert len(episodes) == on_disk["episodes"] >= 10  # toy episodes: at most 20 steps, 200 frames
+    ends = [int(e["frames"]) for e in episodes]
+    assert ends == [sum(int(e["steps"]) for e in episodes[: i + 1]) for i in range(len(episodes))]
+    assert all(1 <= int(e["steps"]) <= 20 and float(e["beta_mean"]) == 1.0 for e in episodes)
+    assert all(float(e["success"]) == (int(e["steps"]) < 20) for e in episodes[:-1])
+    successes = [float(e["success"]) for e in episodes]
+    assert on_disk["train/success_last20"] == pytest.approx(sum(successes) / len(successes))
 
 
 def test_fast_smoke_nominal_evaluates_without_learning(tmp_path):
@@ -160,7 +168,7 @@ def test_train_py_ubongo_tiny_budget(tmp_path, adaptation):
     summary = json.loads((tmp_path / "summary.json").read_text())
     for key in (*EVAL_KEYS, "frames", "wall_clock_s", "config"):
         assert key in summary, key
-    assert summary["frames"] == 150
+    assert summary["frames"] == (0 if adaptation == "nominal" else 150)
     assert 1 <= summary["eval/steps_to_success"] <= 100
 
 

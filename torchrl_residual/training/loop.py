@@ -8,7 +8,6 @@ skips learning and runs the same evaluation, the paper's red dashed line.
 
 from __future__ import annotations
 
-import collections
 import logging as _pylogging
 import math
 import random
@@ -52,6 +51,40 @@ def _log(logger, metrics: dict[str, float], step: int) -> None:
     if logger is not None:
         for key, value in metrics.items():
             logger.log_scalar(key, float(value), step=step)
+
+
+class _EpisodeTracker:
+    """One row per finished training episode (the paper's own metric: the exploring policy's episodes):
+    its index, the frames so far, return, steps until it ended, success and the gate's mean beta."""
+
+    def __init__(self, log: MetricsHistory):
+        self.log, self.beta_sum, self.steps = log, 0.0, 0  # the open episode's beta sum and length
+
+    def add(self, data, frames_before: int) -> list[dict]:
+        done = data["next", "done"].reshape(-1)  # [T]
+        beta = data["beta"].reshape(-1).float()  # [T]
+        rows, start = [], 0
+        for end in done.nonzero().reshape(-1).tolist():
+            self.beta_sum += float(beta[start : end + 1].sum())
+            self.steps += end + 1 - start
+            row = {
+                "episode": len(self.log.rows),
+                "frames": frames_before + end + 1,
+                "return": float(data["next", "episode_reward"][end]),
+                "steps": self.steps,
+                "success": float(data["next", "terminated"][end]),
+                "beta_mean": self.beta_sum / self.steps,
+            }
+            self.log.append(row)
+            rows.append(row)
+            self.beta_sum, self.steps, start = 0.0, 0, end + 1
+        self.beta_sum += float(beta[start:].sum())
+        self.steps += done.numel() - start
+        return rows
+
+    def success_rate(self, last: int) -> float | None:
+        recent = self.log.rows[-last:]
+        return sum(r["success"] for r in recent) / len(recent) if recent else None
 
 
 def _record_video(cfg: TrainConfig, nominal: NominalModel, policy, path: Path) -> Path | None:
@@ -122,6 +155,7 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
     env = make_training_env(cfg, nominal, seed=cfg.seed)
     eval_env = make_training_env(cfg, nominal, seed=ev.seed)
     history = MetricsHistory(run_dir / "metrics.csv")
+    episode_log = MetricsHistory(run_dir / "episodes.csv")
     exp_name = f"{cfg.adaptation.name}_seed{cfg.seed}"
 
     if not cfg.adaptation.learn:  # the nominal: the same evaluation, no learning
@@ -150,6 +184,7 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
         frames, episodes = state["frames"], state["episodes"]
         next_eval, next_ckpt = state["next_eval"], state["next_ckpt"]
         history = MetricsHistory(run_dir / "metrics.csv", state["history"])
+        episode_log = MetricsHistory(run_dir / "episodes.csv", state["episode_rows"])
         logger_id = state.get("logger_id")
         log.info("resumed from %s at %d frames", ckpt_path, frames)
     logger = make_logger(cfg, run_dir, exp_name, run_id=logger_id)
@@ -176,6 +211,7 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
             "next_eval": next_eval,
             "next_ckpt": next_ckpt,
             "history": history.rows,
+            "episode_rows": episode_log.rows,
             "logger_id": logger_id,
         }
         save_checkpoint(ckpt_path, state)
@@ -185,7 +221,7 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
         final = evaluate_now()
         next_eval = frames + ev.every_frames
     remaining = total - frames
-    recent = collections.deque(maxlen=10)  # (episode reward, success) of the last episodes
+    tracker = _EpisodeTracker(episode_log)
     pbar = tqdm(total=total, initial=frames, disable=not cfg.progress, unit="frame", dynamic_ncols=True)
 
     # ---- loop: collect, learn, log, evaluate, checkpoint
@@ -199,19 +235,16 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
             auto_register_policy_transforms=False,
         )
         for data in collector:
+            finished = tracker.add(data, frames)
             frames += data.numel()
             train_metrics = {f"train/{k}": v for k, v in learner.learn(data, frames).items()}
             collector.update_policy_weights_()
 
-            done = data["next", "done"].squeeze(-1)  # [T]
-            rewards = data["next", "episode_reward"][done].squeeze(-1)  # [E]
-            successes = data["next", "terminated"][done].squeeze(-1).float()  # [E]
-            recent.extend(zip(rewards.tolist(), successes.tolist()))
-            episodes += int(done.sum())
+            episodes += len(finished)
             train_metrics["train/beta_mean"] = float(data["beta"].float().mean())
-            if done.any():
-                train_metrics["train/episode_reward"] = float(rewards.mean())
-                train_metrics["train/success"] = float(successes.mean())
+            if finished:
+                train_metrics["train/episode_reward"] = float(np.mean([r["return"] for r in finished]))
+                train_metrics["train/success"] = float(np.mean([r["success"] for r in finished]))
             last_train.update(train_metrics)
             _log(logger, train_metrics, frames)
 
@@ -222,10 +255,11 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
                 next_ckpt = frames + ck.every_frames
                 checkpoint_now()
             pbar.update(data.numel())
-            if recent:
+            if episode_log.rows:
+                recent = episode_log.rows[-10:]
                 pbar.set_postfix(
-                    reward=f"{np.mean([r for r, _ in recent]):.1f}",
-                    success=f"{np.mean([s for _, s in recent]):.2f}",
+                    reward=f"{np.mean([r['return'] for r in recent]):.1f}",
+                    success=f"{tracker.success_rate(10):.2f}",
                     eval=f"{history.rows[-1]['eval/success_rate']:.2f}",
                 )
             if frames >= total:
@@ -236,7 +270,12 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
         final = evaluate_now()
     if ck.every_frames:
         checkpoint_now()
-    extra = {"frames": frames, "episodes": episodes, "wall_clock_s": time.perf_counter() - t_start}
+    extra = {
+        "frames": frames,
+        "episodes": episodes,
+        "train/success_last20": tracker.success_rate(20),
+        "wall_clock_s": time.perf_counter() - t_start,
+    }
     extra.update(
         {k.removeprefix("train/"): v for k, v in last_train.items() if k in ("train/alpha", "train/updates")}
     )
