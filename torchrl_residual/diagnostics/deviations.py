@@ -22,7 +22,6 @@ prints one JSON line (see :func:`summarize`). Start ``i`` is the first episode a
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 from collections.abc import Callable, Sequence
@@ -203,7 +202,7 @@ def summarize(records: list[dict], significant: float = 0.5) -> dict:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from .scripted import add_policy_arguments, setup
+    from .scripted import add_policy_arguments, report, setup
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_policy_arguments(parser)
@@ -226,9 +225,7 @@ def main(argv: list[str] | None = None) -> dict:
         critic=critic,
     )
     out = {"policy": args.policy, "delta": args.delta, "steps": args.steps, **summarize(records)}
-    print(json.dumps(out))
-    env.close(raise_if_closed=False)
-    return out
+    return report(out, env)
 
 
 if __name__ == "__main__":

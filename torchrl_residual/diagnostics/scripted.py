@@ -190,6 +190,13 @@ def setup(args: argparse.Namespace, parser: argparse.ArgumentParser):
     return cfg, env, policy, learner
 
 
+def report(out: dict, env) -> dict:
+    """Print ``out`` as one JSON line and close ``env``: the end of each diagnostics CLI."""
+    print(json.dumps(out))
+    env.close(raise_if_closed=False)
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_policy_arguments(parser)
@@ -213,9 +220,7 @@ def main(argv: list[str] | None = None) -> dict:
     if any("final_interest_pose" in e for e in metrics["episodes"]):
         scene = getattr(getattr(innermost_env(env), "config", None), "scene", None)
         out["modes"] = failure_modes(metrics["episodes"], getattr(scene, "cube_size", 0.035))
-    print(json.dumps(out))
-    env.close(raise_if_closed=False)
-    return out
+    return report(out, env)
 
 
 if __name__ == "__main__":

@@ -138,25 +138,15 @@ class SACLearner:
         self.cfg = cfg
         self.action_spec = _action_leaf(action_spec)
         self.actor, self.qvalue = make_sac_modules(cfg, obs_dim, self.action_spec)
+        # the collector samples the squashed Gaussian; the evaluation takes tanh(loc) (DETERMINISTIC)
+        self.policy = self.eval_policy = self.actor
+        self.init_random_frames = cfg.init_random_frames
         self.loss, self.target_updater = make_loss(cfg, self.actor, self.qvalue)
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
         size = cfg.buffer_size or max(capacity, cfg.batch_size)
         self.replay = make_replay_buffer(cfg.batch_size, size)
         self.updates = 0
 
-    @property
-    def policy(self) -> ProbabilisticActor:
-        """The behaviour policy of the collector (a sample of the squashed Gaussian)."""
-        return self.actor
-
-    @property
-    def eval_policy(self) -> ProbabilisticActor:
-        """The deterministic policy (``tanh(loc)`` under ``ExplorationType.DETERMINISTIC``)."""
-        return self.actor
-
-    @property
-    def init_random_frames(self) -> int:
-        return self.cfg.init_random_frames
 
     def actor_loss_extra(self) -> torch.Tensor | None:
         """A term added to the actor's loss (none for the paper's SAC)."""
