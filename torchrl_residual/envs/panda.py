@@ -111,7 +111,7 @@ class Panda(composer.Entity):
     """
 
     def _build(self, config: SceneConfig | None = None, frictionloss_scale: float = 1.0) -> None:
-        self._config = config = config or SceneConfig()
+        self.config = config = config or SceneConfig()
         root = mjcf.from_path(MODEL_XML)
         self._mjcf_root = root
         if not (isinstance(frictionloss_scale, (int, float)) and 0.0 <= frictionloss_scale < float("inf")):
@@ -132,7 +132,7 @@ class Panda(composer.Entity):
                 TCP_OFFSET + config.grasp_height - 0.002 - finger.size[2],
             )
         hand = root.find("body", "hand")
-        self._tcp_site = root.find("site", TCP_SITE)
+        self.tcp_site = root.find("site", TCP_SITE)  # E between the closed fingers, 0.1034 m from the flange
         self._grasp = grasp_pose_from_config(config)  # X_IE
         x_he = np.array([0.0, 0.0, TCP_OFFSET, 1.0, 0.0, 0.0, 0.0])  # TCP in the hand frame
         x_hi = pose_mul(x_he, pose_inv(self._grasp))  # X_HI = X_HE X_EI
@@ -154,53 +154,21 @@ class Panda(composer.Entity):
                 margin=0.0,
                 friction=geom_friction(mu),
             )
-        self._interest_site = red.add(
+        self.interest_site = red.add(  # the interest frame I on the red shape
             "site", name=INTEREST_SITE, pos=(0.0, 0.0, 0.0), size=(0.004,), rgba=(1, 1, 0, 1), group=3
         )
-        self._red_body = red
-        self._joints = tuple(root.find("joint", n) for n in JOINT_NAMES)
-        self._actuators = tuple(root.find("actuator", n) for n in ACTUATOR_NAMES)
-        self._base_body = root.find("body", BASE_BODY)
+        self.red_shape_body = red
+        self.joints = tuple(root.find("joint", n) for n in JOINT_NAMES)  # the 7 arm hinges, arm order
+        self.actuators = tuple(root.find("actuator", n) for n in ACTUATOR_NAMES)  # torque motors
+        self.base_body = root.find("body", BASE_BODY)
 
     @property
     def mjcf_model(self) -> mjcf.RootElement:
         return self._mjcf_root
 
-    @property
-    def config(self) -> SceneConfig:
-        return self._config
-
-    @property
-    def joints(self) -> tuple[mjcf.Element, ...]:
-        """The 7 arm hinge joints in arm order."""
-        return self._joints
-
-    @property
-    def actuators(self) -> tuple[mjcf.Element, ...]:
-        """The 7 torque motors (ctrlrange = :data:`TORQUE_LIMITS`)."""
-        return self._actuators
-
-    @property
-    def base_body(self) -> mjcf.Element:
-        return self._base_body
-
-    @property
-    def tcp_site(self) -> mjcf.Element:
-        """The end-effector site E between the closed fingers, 0.1034 m from the flange, z = approach."""
-        return self._tcp_site
-
-    @property
-    def interest_site(self) -> mjcf.Element:
-        """Site of the interest frame I on the red shape."""
-        return self._interest_site
-
-    @property
-    def red_shape_body(self) -> mjcf.Element:
-        return self._red_body
-
     def red_shape_mass(self, physics) -> float:
         """Mass of the red shape as compiled (kg)."""
-        return float(physics.bind(self._red_body).mass)
+        return float(physics.bind(self.red_shape_body).mass)
 
     def grasp_pose(self, physics) -> np.ndarray:
         """The grasp ``X_IE`` ``[7]`` (TCP pose in I) as realised by the compiled model.
@@ -216,17 +184,17 @@ class Panda(composer.Entity):
 
     def tcp_pose(self, physics) -> np.ndarray:
         """World pose of the TCP ``[7]``."""
-        return site_pose(physics, self._tcp_site)
+        return site_pose(physics, self.tcp_site)
 
     def interest_pose(self, physics) -> np.ndarray:
         """World pose of the interest frame I ``[7]``."""
-        return site_pose(physics, self._interest_site)
+        return site_pose(physics, self.interest_site)
 
     def set_joint_positions(self, physics, qpos: np.ndarray) -> None:
         """Write arm joint positions (zero velocities) and recompute kinematics (``mj_forward``)."""
         qpos = np.asarray(qpos, dtype=np.float64)
         if qpos.shape != (7,) or not np.isfinite(qpos).all():
             raise ValueError(f"qpos: expected 7 finite joint positions, got shape {qpos.shape}")
-        physics.bind(self._joints).qpos = qpos
-        physics.bind(self._joints).qvel = 0.0
+        physics.bind(self.joints).qpos = qpos
+        physics.bind(self.joints).qvel = 0.0
         physics.forward()

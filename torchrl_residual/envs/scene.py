@@ -52,7 +52,7 @@ class UbongoBoard(composer.Entity):
     """
 
     def _build(self, config: SceneConfig | None = None) -> None:
-        self._config = config = config or SceneConfig()
+        self.config = config = config or SceneConfig()
         s, c = config.cube_size, config.clearance
         root = mjcf.RootElement(model="board")
         self._mjcf_root = root
@@ -93,22 +93,13 @@ class UbongoBoard(composer.Entity):
                     "geom", name=f"{colour}_box{n}", type="box", pos=pos, size=half_size, rgba=RGBA[colour]
                 )
             self._shape_bodies[colour] = body
-        self._target_site = board.add(
+        self.target_site = board.add(  # the target frame T
             "site", name=TARGET_SITE, pos=(0.0, 0.0, tz), size=(0.004,), rgba=(1, 1, 0, 1), group=3
         )
 
     @property
     def mjcf_model(self) -> mjcf.RootElement:
         return self._mjcf_root
-
-    @property
-    def target_site(self) -> mjcf.Element:
-        """Site of the target frame T."""
-        return self._target_site
-
-    @property
-    def config(self) -> SceneConfig:
-        return self._config
 
     @property
     def blue_shape_body(self) -> mjcf.Element:
@@ -120,7 +111,7 @@ class UbongoBoard(composer.Entity):
 
     def target_pose(self, physics) -> np.ndarray:
         """World pose ``X_WT`` of the target frame, ``[7]`` (x, y, z, qw, qx, qy, qz)."""
-        return site_pose(physics, self._target_site)
+        return site_pose(physics, self.target_site)
 
 
 def _configure_arena(arena: composer.Arena, config: SceneConfig) -> None:

@@ -96,8 +96,8 @@ class UbongoInsertion(composer.Task):
     """
 
     def __init__(self, config: UbongoEnvConfig | None = None):
-        self._config = config = config if config is not None else UbongoEnvConfig()
-        self._arena, self._panda, self._board = build_arena(config.scene, config.effects)
+        self.config = config = config if config is not None else UbongoEnvConfig()
+        self._arena, self.panda, self.board = build_arena(config.scene, config.effects)
         physics_timestep = float(self._arena.mjcf_model.option.timestep or 0.002)
         self.set_timesteps(
             control_timestep=config.physics_steps_per_action * physics_timestep,
@@ -106,23 +106,23 @@ class UbongoInsertion(composer.Task):
         self._low = np.array([*config.workspace.low, -1.0, -1.0, -1.0, -1.0])
         self._high = np.array([*config.workspace.high, 1.0, 1.0, 1.0, 1.0])
         self._goal = GOAL_POSE.numpy().copy()  # [7] float64, the inserted pose of I in T
-        self._controller: CartesianImpedanceController | None = None
+        self.controller: CartesianImpedanceController | None = None
         self._x_wt = IDENTITY_POSE.copy()  # world pose of the target frame, set after compile
         self._x_tw = IDENTITY_POSE.copy()
         self._true_grasp = IDENTITY_POSE.copy()
         self._assumed_grasp = IDENTITY_POSE.copy()
         self._inv_assumed_grasp = IDENTITY_POSE.copy()
-        self._step_count = 0
-        self._success = False
-        self._unstable = False
+        self.step_count = 0
+        self.success = False
+        self.unstable = False
         self._reward = 0.0
         self._true_interest = IDENTITY_POSE.copy()
         self._observables = {
             "ee_pose": observable.Generic(self._observe_ee_pose),
             "interest_pose": observable.Generic(self._observe_interest_pose),
-            "step_count": observable.Generic(lambda physics: np.array([self._step_count], dtype=np.int64)),
-            "success": observable.Generic(lambda physics: np.array([self._success])),
-            "unstable": observable.Generic(lambda physics: np.array([self._unstable])),
+            "step_count": observable.Generic(lambda physics: np.array([self.step_count], dtype=np.int64)),
+            "success": observable.Generic(lambda physics: np.array([self.success])),
+            "unstable": observable.Generic(lambda physics: np.array([self.unstable])),
         }
         for obs in self._observables.values():
             obs.enabled = True
@@ -133,36 +133,8 @@ class UbongoInsertion(composer.Task):
         return self._arena
 
     @property
-    def config(self) -> UbongoEnvConfig:
-        return self._config
-
-    @property
-    def panda(self):
-        return self._panda
-
-    @property
-    def board(self):
-        return self._board
-
-    @property
     def task_observables(self):
         return self._observables
-
-    @property
-    def controller(self) -> CartesianImpedanceController | None:
-        return self._controller
-
-    @property
-    def step_count(self) -> int:
-        return self._step_count
-
-    @property
-    def success(self) -> bool:
-        return self._success
-
-    @property
-    def unstable(self) -> bool:
-        return self._unstable
 
     @property
     def target_frame(self) -> np.ndarray:
@@ -195,42 +167,42 @@ class UbongoInsertion(composer.Task):
         return pose_mul(self._x_tw, pose_world)
 
     def _observe_ee_pose(self, physics) -> np.ndarray:
-        return self._in_target(site_pose(physics, self._panda.tcp_site))
+        return self._in_target(site_pose(physics, self.panda.tcp_site))
 
     def _observe_interest_pose(self, physics) -> np.ndarray:
-        x_te = self._in_target(site_pose(physics, self._panda.tcp_site))
+        x_te = self._in_target(site_pose(physics, self.panda.tcp_site))
         return pose_mul(x_te, self._inv_assumed_grasp)
 
     # ------------------------------------------------------------------ episode
     def after_compile(self, physics, random_state):
-        cfg = self._config
+        cfg = self.config
         physics.forward()
-        self._x_wt = site_pose(physics, self._board.target_site)
+        self._x_wt = site_pose(physics, self.board.target_site)
         self._x_tw = pose_inv(self._x_wt)
         self._hand_force_world = np.empty(3)  # [3], the pull in W (N)
         mujoco.mju_rotVecQuat(self._hand_force_world, np.asarray(cfg.effects.hand_force), self._x_wt[3:])
-        self._hand_body = physics.bind(self._panda.mjcf_model.find("body", "hand"))
-        self._true_grasp = np.asarray(self._panda.grasp_pose(physics), dtype=np.float64)
+        self._hand_body = physics.bind(self.panda.mjcf_model.find("body", "hand"))
+        self._true_grasp = np.asarray(self.panda.grasp_pose(physics), dtype=np.float64)
         self._assumed_grasp = np.asarray(cfg.effects.assumed_grasp(self._true_grasp), dtype=np.float64)
         self._inv_assumed_grasp = pose_inv(self._assumed_grasp)
-        self._arm_qpos = physics.bind(self._panda.joints).qpos  # view into data.qpos
-        self._arm_qvel = physics.bind(self._panda.joints).qvel  # for writing only: reads are not refreshed
-        self._arm_dofs = np.asarray(physics.bind(self._panda.joints).dofadr)  # read data.qvel[...] instead
-        self._ctrl_ids = np.asarray(physics.bind(self._panda.actuators).element_id)
-        self._controller = CartesianImpedanceController.from_physics(
+        self._arm_qpos = physics.bind(self.panda.joints).qpos  # view into data.qpos
+        self._arm_qvel = physics.bind(self.panda.joints).qvel  # for writing only: reads are not refreshed
+        self._arm_dofs = np.asarray(physics.bind(self.panda.joints).dofadr)  # read data.qvel[...] instead
+        self._ctrl_ids = np.asarray(physics.bind(self.panda.actuators).element_id)
+        self.controller = CartesianImpedanceController.from_physics(
             physics,
             cfg.gains,
             cfg.effects,
             backend=cfg.jacobian_backend,
-            site=int(physics.bind(self._panda.tcp_site).element_id),
-            joints=[int(i) for i in physics.bind(self._panda.joints).element_id],
+            site=int(physics.bind(self.panda.tcp_site).element_id),
+            joints=[int(i) for i in physics.bind(self.panda.joints).element_id],
             actuators=[int(i) for i in self._ctrl_ids],
             loop=cfg.control_loop,
         )
 
     def initialize_episode(self, physics, random_state):
         """Sample the red shape's start in the start region, place the arm there by IK, reset the control."""
-        cfg = self._config
+        cfg = self.config
         generator = torch.Generator().manual_seed(int(random_state.randint(0, 2**31 - 1)))
         home = np.asarray(HOME_QPOS, dtype=np.float64)
         q = None
@@ -250,9 +222,9 @@ class UbongoInsertion(composer.Task):
         self._arm_qvel[:] = 0.0
         self._hand_body.xfrc_applied[:3] = self._hand_force_world  # the unmodelled pull (reset zeroes it)
         physics.forward()
-        self._controller.reset(q, site_pose(physics, self._panda.tcp_site))
-        self._step_count = 0
-        self._unstable = False
+        self.controller.reset(q, site_pose(physics, self.panda.tcp_site))
+        self.step_count = 0
+        self.unstable = False
         self._update_outcome(physics)
 
     def before_step(self, physics, action, random_state):
@@ -266,16 +238,16 @@ class UbongoInsertion(composer.Task):
         if norm < 1e-9:
             raise ValueError("action: the quaternion part has zero norm")
         pose_t = np.concatenate([np.clip(a[:3], self._low[:3], self._high[:3]), a[3:] / norm])
-        self._controller.set_target(pose_mul(self._x_wt, pose_t))
+        self.controller.set_target(pose_mul(self._x_wt, pose_t))
 
     def before_substep(self, physics, action, random_state):
         """The 1 kHz impedance law: torques to the motors (zero once a blow-up was detected)."""
-        if self._unstable:
+        if self.unstable:
             physics.data.ctrl[self._ctrl_ids] = 0.0
             return
-        tau = self._controller.compute(write_ctrl=True)
+        tau = self.controller.compute(write_ctrl=True)
         if not np.isfinite(tau).all():
-            self._unstable = True
+            self.unstable = True
             physics.data.ctrl[self._ctrl_ids] = 0.0
 
     def control_step(self, physics, n_ticks: int) -> tuple[int, int]:
@@ -285,34 +257,34 @@ class UbongoInsertion(composer.Task):
         Returns:
             ``(ticks done, bitmask of newly raised mjtWarning)``; the ticks stop at the first new warning.
         """
-        ticks, zeroed, mask = self._controller.run(n_ticks, zero_ctrl=self._unstable)
-        self._unstable = self._unstable or zeroed
+        ticks, zeroed, mask = self.controller.run(n_ticks, zero_ctrl=self.unstable)
+        self.unstable = self.unstable or zeroed
         return ticks, mask
 
     def after_step(self, physics, random_state):
-        self._step_count += 1
+        self.step_count += 1
         data = physics.data
-        if not self._unstable:
+        if not self.unstable:
             warnings = sum(int(data.warning[i].number) for i in range(int(mujoco.mjtWarning.mjNWARNING)))
-            self._unstable = bool(
+            self.unstable = bool(
                 warnings > 0
                 or not np.isfinite(data.qpos).all()
                 or not np.isfinite(data.qvel).all()
-                or np.abs(data.qvel[self._arm_dofs]).max() > self._config.unstable_qvel
+                or np.abs(data.qvel[self._arm_dofs]).max() > self.config.unstable_qvel
             )
-        if not self._unstable:
+        if not self.unstable:
             self._update_outcome(physics)
         else:  # the state is meaningless: keep the last stable reward, no success
-            self._success = False
+            self.success = False
 
     def _update_outcome(self, physics):
-        cfg = self._config
-        interest = self._in_target(site_pose(physics, self._panda.interest_site))  # [7] true X_TI
+        cfg = self.config
+        interest = self._in_target(site_pose(physics, self.panda.interest_site))  # [7] true X_TI
         self._true_interest = interest
         self._reward = float(pose_reward(interest, self._goal, cfg.reward.w_p, cfg.reward.w_q))
         pos_err = float(np.linalg.norm(interest[:3] - self._goal[:3]))
         ang_err = float(poses.quat_angle(self._goal[3:], interest[3:]))
-        self._success = pos_err < cfg.success_position_tol and ang_err < cfg.success_angle_tol
+        self.success = pos_err < cfg.success_position_tol and ang_err < cfg.success_angle_tol
 
     @property
     def true_interest_pose(self) -> np.ndarray:
@@ -323,7 +295,7 @@ class UbongoInsertion(composer.Task):
         return self._reward
 
     def get_discount(self, physics) -> float:
-        return 0.0 if self._success else 1.0
+        return 0.0 if self.success else 1.0
 
     def should_terminate_episode(self, physics) -> bool:
-        return self._success or self._unstable or self._step_count >= self._config.max_steps
+        return self.success or self.unstable or self.step_count >= self.config.max_steps
