@@ -242,7 +242,7 @@ def test_residual_action_nominal_of_wrong_size_at_spec_time():
 
 def test_mixed_gate_rows_match_row_by_row():
     """One batch mixing alpha in {0, 1}, fractional and out-of-range alphas equals composing row by row
-    (the exact lerp path for {0, 1} and the slerp path are chosen per batch, the values per row)."""
+    (whether the slerp is computed is decided per batch, the values per row)."""
     comp = PoseComposition(0.02, 0.1)
     alpha = torch.tensor([0.0, 1.0, 0.25, 1.5, -0.5, 1.0, 0.0, 0.75] * 2).unsqueeze(-1)  # [N, 1]
     beta = torch.linspace(0.0, 1.0, N).unsqueeze(-1)
@@ -262,8 +262,8 @@ def test_mixed_gate_rows_match_row_by_row():
 
 
 def test_fused_quaternion_ops_match_pytorch_kinematics():
-    """The composition's quaternion product and exp map (``geometry``, two-kernel versions) give the values
-    of ``pytorch_kinematics`` in float32 and float64, with broadcasting, and the identity at zero."""
+    """The composition's quaternion product and exp map (``geometry``) give the values of
+    ``pytorch_kinematics`` in float32 and float64, with broadcasting, and the identity at zero."""
     from pytorch_kinematics import transforms as pkt
 
     from torchrl_residual.geometry import axis_angle_to_quat, quat_apply, quat_multiply
@@ -299,9 +299,8 @@ def test_gate_outputs_are_observations_not_state():
 
 
 def test_unbatched_rows_match_the_batched_composition():
-    """An unbatched env takes a host-side path (gate read as numbers, no lerp at alpha in {0, 1}, nothing
-    composed at beta = 0, matrix-vector products): every row composed alone equals the batched result, and
-    the exact cases stay exact."""
+    """An unbatched env (batch size ``()``): every row composed alone equals the batched result, and the
+    exact cases (beta = 0 with alpha in {0, 1}) stay exact."""
     comp = PoseComposition(0.02, (0.1, 0.2, 0.3))
     alpha = torch.tensor([0.0, 1.0, 0.25, 1.5, -0.5, 1.0, 0.0, 0.75] * 2).unsqueeze(-1)  # [N, 1]
     beta = torch.tensor([0.0, 0.0, 1.0, 0.5, 1.0, 1.0, 1.0, 0.0] * 2).unsqueeze(-1)
@@ -320,7 +319,7 @@ def test_unbatched_rows_match_the_batched_composition():
     nan[4] = float("nan")
     with pytest.raises(ValueError, match="'nominal_pose'.*non-unit"):
         _compose(comp, CURRENT[0], nan, RESIDUAL[0], ONE[0], ONE[0])
-    # without the checks the same maths runs on the device (no host read)
+    # without the unit-norm check the values are the same
     unchecked = PoseComposition(0.02, (0.1, 0.2, 0.3), check_quaternions=False)
     for i in range(N):
         row = _compose(unchecked, CURRENT[i], NOMINAL[i], RESIDUAL[i], alpha[i], beta[i])

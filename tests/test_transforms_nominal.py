@@ -197,7 +197,7 @@ def test_nominal_policy_infers_spec():
 
 @pytest.mark.slow
 def test_panda_env_check():
-    """The full stack on the Panda env of ``torchrl_residual.envs`` (about 5 s: MuJoCo model build)."""
+    """The full stack on the Panda env of ``torchrl_residual.envs`` (slow: it builds the MuJoCo model)."""
     from torchrl_residual.envs import make_env
 
     env = make_residual_env(

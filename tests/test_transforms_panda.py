@@ -2,7 +2,7 @@
 
 ``check_env_specs`` for every gate with ``PoseComposition``, alone, in ``SerialEnv(2)`` and in
 ``ParallelEnv(2)`` whose sub-envs end episodes at different steps; per-env nominal and phase across partial
-resets. ParallelEnv costs 2-5 s per gate here, so two gates run in the default suite and the rest are slow.
+resets. A ParallelEnv is slow to start, so two gates run in the default suite and the rest are marked slow.
 """
 
 from __future__ import annotations

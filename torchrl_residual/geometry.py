@@ -21,6 +21,7 @@ __all__ = [
     "quat_apply",
     "quat_canonical",
     "quat_normalize",
+    "quat_exp",
     "axis_angle_to_quat",
     "quat_to_axis_angle",
     "quat_difference",
@@ -60,7 +61,10 @@ def quat_multiply(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
     Computed as the outer product ``q1 q2^T`` times one ``[16, 4]`` sign matrix (two kernels instead of
     the 16 products and 12 sums of ``pytorch_kinematics.quaternion_raw_multiply``, same values).
     """
-    outer = (q1.unsqueeze(-1) * q2.unsqueeze(-2)).flatten(-2)  # [*B, 16]
+    if q1.ndim == 1 and q2.ndim == 1:  # two quaternions: torch.outer, one kernel
+        outer = torch.outer(q1, q2).view(16)  # [16]
+    else:
+        outer = (q1.unsqueeze(-1) * q2.unsqueeze(-2)).flatten(-2)  # [*B, 16]
     signs = _HAMILTON.get(outer.dtype) if outer.device.type == "cpu" else None
     if signs is None:
         signs = _HAMILTON[torch.float32].to(outer)
@@ -88,14 +92,23 @@ def quat_normalize(q: torch.Tensor) -> torch.Tensor:
     return q / q.norm(dim=-1, keepdim=True).clamp_min(torch.finfo(q.dtype).tiny)
 
 
-def axis_angle_to_quat(v: torch.Tensor) -> torch.Tensor:
-    """Exponential map: axis-angle ``[*B, 3]`` to unit quaternion ``[*B, 4]``.
+def quat_exp(h: torch.Tensor) -> torch.Tensor:
+    """Quaternion exponential of the pure quaternion ``[0, h]``: ``[cos|h|, sin|h| h / |h|]``, ``[*B, 4]``.
 
-    ``dq = [cos(|v|/2), v/|v| sin(|v|/2)] = [cos(|v|/2), sinc(|v| / 2π) v / 2]`` (paper, Sec. III-E;
-    ``torch.sinc(x) = sin(πx) / (πx)``): exactly the identity at ``v = 0``, finite gradients there.
+    Written ``[cos|h|, sinc(|h| / π) h]`` (``torch.sinc(x) = sin(πx) / (πx)``): exactly the identity at
+    ``h = 0``, finite gradients there. ``h [*B, 3]`` is half the rotation vector (see
+    :func:`axis_angle_to_quat`).
     """
-    half = 0.5 * torch.linalg.vector_norm(v, dim=-1, keepdim=True)  # |v| / 2, [*B, 1]
-    return torch.cat([torch.cos(half), torch.sinc(half * (1.0 / math.pi)) * (0.5 * v)], -1)
+    angle = torch.linalg.vector_norm(h, dim=-1, keepdim=True)  # [*B, 1]
+    return torch.cat([torch.cos(angle), torch.sinc(angle * (1.0 / math.pi)) * h], -1)
+
+
+def axis_angle_to_quat(v: torch.Tensor) -> torch.Tensor:
+    """Exponential map: axis-angle ``[*B, 3]`` to unit quaternion ``[*B, 4]``, ``quat_exp(v / 2)``.
+
+    ``dq = [cos(|v|/2), v/|v| sin(|v|/2)]`` (paper, Sec. III-E): exactly the identity at ``v = 0``.
+    """
+    return quat_exp(0.5 * v)
 
 
 def quat_to_axis_angle(q: torch.Tensor) -> torch.Tensor:

@@ -9,6 +9,7 @@ action is recorded under ``record_key`` (``"env_action"``) for logging.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -16,13 +17,18 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
-from ..geometry import axis_angle_to_quat, quat_multiply, quat_slerp
+from ..geometry import quat_exp, quat_multiply, quat_slerp
 from ._base import check_spec_key, require_key
 
 __all__ = ["PoseComposition", "ResidualAction"]
 
 UNIT_TOLERANCE = 1e-3
 """A quaternion counts as unit when its norm lies in ``[1 - UNIT_TOLERANCE, 1 + UNIT_TOLERANCE]``."""
+
+
+def _as(tensor: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``tensor`` in ``like``'s dtype and device (itself when it already is)."""
+    return tensor if tensor.dtype == like.dtype and tensor.device == like.device else tensor.to(like)
 
 
 def _limits(value: float | Sequence[float], name: str) -> torch.Tensor:
@@ -110,15 +116,16 @@ class _InverseComposition(Transform):
             self._read_bounds(self._env_leaf())
         if self._low is None:
             return None, None
-        return self._low.to(like), self._high.to(like)
+        return _as(self._low, like), _as(self._high, like)
 
     def _gate(self, tensordict: TensorDictBase, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(alpha, beta)`` ``[*B, 1]`` in ``like``'s dtype; a key set to ``None`` reads as 1."""
         name = type(self).__name__
-        one = torch.ones((*like.shape[:-1], 1), dtype=like.dtype, device=like.device)
-        alpha = one if self.alpha_key is None else require_key(tensordict, self.alpha_key, name, 1)
-        beta = one if self.beta_key is None else require_key(tensordict, self.beta_key, name, 1)
-        return alpha.to(like.dtype), beta.to(like.dtype)
+        if self.alpha_key is None or self.beta_key is None:
+            one = torch.ones((*like.shape[:-1], 1), dtype=like.dtype, device=like.device)
+        alpha = one if self.alpha_key is None else _as(require_key(tensordict, self.alpha_key, name, 1), like)
+        beta = one if self.beta_key is None else _as(require_key(tensordict, self.beta_key, name, 1), like)
+        return alpha, beta
 
     # -- forward path: only the record -------------------------------------------------------------------
     def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
@@ -216,6 +223,9 @@ class PoseComposition(_InverseComposition):
         super().__init__(action_key, record_key, alpha_key, beta_key)
         self.register_buffer("max_delta_pos", _limits(max_delta_pos, "max_delta_pos"))
         self.register_buffer("max_delta_rot", _limits(max_delta_rot, "max_delta_rot"))
+        # [dp_max, dnu_max / 2]: the rotation's half angle is what the quaternion exponential takes
+        half_max = torch.cat([self.max_delta_pos, 0.5 * self.max_delta_rot])
+        self.register_buffer("max_delta_half", half_max, persistent=False)
         self.current_pose_key, self.nominal_key = current_pose_key, nominal_key
         self.check_quaternions = check_quaternions
 
@@ -246,34 +256,64 @@ class PoseComposition(_InverseComposition):
                 f"PoseComposition: residual {self.action_key!r} must be [*B, 6], got {tuple(residual.shape)}"
             )
         c = require_key(tensordict, self.current_pose_key, "PoseComposition", 7)  # [*B, 7]
-        n = require_key(tensordict, self.nominal_key, "PoseComposition", 7).to(c.dtype)  # [*B, 7]
+        n = _as(require_key(tensordict, self.nominal_key, "PoseComposition", 7), c)  # [*B, 7]
         alpha, beta = self._gate(tensordict, c)  # [*B, 1] each
-        if self.check_quaternions:
-            self._check_unit_quaternions(c, n)
-        r = residual.to(c.dtype).clamp(-1.0, 1.0)  # [*B, 6]
-        dp = r[..., :3] * self.max_delta_pos.to(c.dtype)  # Δp [*B, 3]
-        dnu = r[..., 3:] * self.max_delta_rot.to(c.dtype)  # Δν [*B, 3]
-        # p_des = c_p + alpha (n_p - c_p) + beta dp; lerp is exact at alpha = 0 and 1
-        p_des = torch.lerp(c[..., :3], n[..., :3], alpha) + beta * dp  # [*B, 3]
-        # q_des = exp(beta dnu) ∘ slerp(c_q, n_q, alpha)
-        q_des = quat_multiply(axis_angle_to_quat(beta * dnu), gated_slerp(c[..., 3:], n[..., 3:], alpha))
-        low, high = self._bounds(p_des)
-        if low is not None:  # the position's bounds; the quaternion is not bounded
-            p_des = torch.clamp(p_des, low[..., :3], high[..., :3])
-        return torch.cat([p_des, q_des], -1).to(residual.dtype)  # [*B, 7]
+        alpha_all, beta_all = self._read_step(c, n, alpha, beta)
+        # the interpolant [c_p + alpha (n_p - c_p), slerp(c_q, n_q, alpha)]: an end point itself where every
+        # row has alpha = 0 (the current pose) or alpha = 1 (the nominal)
+        if alpha_all == 1.0 or alpha_all == 0.0:
+            interp = n if alpha_all == 1.0 else c  # [*B, 7]
+        else:
+            p = torch.lerp(c[..., :3], n[..., :3], alpha)  # [*B, 3], exact at alpha = 0 and 1
+            interp = torch.cat([p, gated_slerp(c[..., 3:], n[..., 3:], alpha)], -1)  # [*B, 7]
+        if beta_all == 0.0:  # the residual does not act: the env receives the interpolant
+            return _as(self._clip(interp.clone() if interp is c or interp is n else interp), residual)
+        # [beta dp, beta dnu / 2] with the residual clipped to [-1, 1]
+        delta = _as(residual, c).clamp(-1.0, 1.0) * _as(self.max_delta_half, c)  # [*B, 6]
+        if beta_all != 1.0:
+            delta = beta * delta
+        # p_des = interp_p + beta dp, q_des = exp(beta dnu) ∘ interp_q, exp(beta dnu) = quat_exp(beta dnu / 2)
+        p_des = interp[..., :3] + delta[..., :3]  # [*B, 3]
+        q_des = quat_multiply(quat_exp(delta[..., 3:]), interp[..., 3:])  # [*B, 4]
+        return _as(self._clip(torch.cat([p_des, q_des], -1)), residual)  # [*B, 7]
 
-    def _check_unit_quaternions(self, current: torch.Tensor, nominal: torch.Tensor) -> None:
-        """Raise if a current or nominal quaternion is not unit norm (NaN and Inf fail too)."""
-        norms = torch.linalg.vector_norm(torch.stack([current[..., 3:], nominal[..., 3:]]), dim=-1)  # [2, *B]
-        unit = (norms - 1.0).abs() <= UNIT_TOLERANCE  # [2, *B]
-        if bool(unit.all()):
-            return
-        for key, row_norms, row_unit in zip((self.current_pose_key, self.nominal_key), norms, unit):
-            if not bool(row_unit.all()):
+    def _read_step(self, current, nominal, alpha, beta) -> tuple[float | None, float | None]:
+        """Check the quaternions and read the gate's kind, in one host read for the whole batch.
+
+        Returns ``(alpha_all, beta_all)``: the value every row shares, ``None`` where rows differ.
+        With ``check_quaternions``, raises if a current or nominal quaternion is not unit norm (NaN fails).
+        """
+        if current.ndim == 1:  # an unbatched env: its numbers, read as they are (no reduction to run)
+            low = [alpha.item(), beta.item()]
+            if self.check_quaternions:
+                low += [math.sqrt(sum(x * x for x in q.tolist()[3:])) for q in (current, nominal)]
+            high = low
+        else:  # the range over the batch of alpha, beta (and |c_q|, |n_q|)
+            rows = [torch.cat([alpha, beta], -1).reshape(-1, 2).T]  # [2, prod B]
+            if self.check_quaternions:
+                quats = torch.stack([current[..., 3:], nominal[..., 3:]])  # [2, *B, 4]
+                rows.append(torch.linalg.vector_norm(quats, dim=-1).reshape(2, -1))  # [2, prod B]
+            low, high = torch.stack(torch.aminmax(torch.cat(rows), dim=-1)).tolist()  # NaN propagates
+        for i, key in enumerate((self.current_pose_key, self.nominal_key), start=2):
+            if self.check_quaternions and not (
+                low[i] >= 1.0 - UNIT_TOLERANCE and high[i] <= 1.0 + UNIT_TOLERANCE
+            ):
+                norms = torch.linalg.vector_norm((current, nominal)[i - 2][..., 3:], dim=-1).tolist()
                 raise ValueError(
-                    f"PoseComposition: {key!r} has a non-unit quaternion (norms {row_norms.tolist()}, "
+                    f"PoseComposition: {key!r} has a non-unit quaternion (norms {norms}, "
                     f"tolerance {UNIT_TOLERANCE}); normalise it where it is written"
                 )
+        return tuple(lo if lo == hi else None for lo, hi in zip(low[:2], high[:2]))
+
+    def _read_bounds(self, env_leaf) -> None:
+        super()._read_bounds(env_leaf)
+        if self._low is not None:  # the position is bounded, the quaternion is not
+            self._low[..., 3:], self._high[..., 3:] = -torch.inf, torch.inf
+
+    def _clip(self, pose: torch.Tensor) -> torch.Tensor:
+        """The position clipped to the env's action bounds."""
+        low, high = self._bounds(pose)
+        return pose if low is None else torch.clamp(pose, low, high)
 
     def extra_repr(self) -> str:
         return f"max_delta_pos={self.max_delta_pos.tolist()}, max_delta_rot={self.max_delta_rot.tolist()}"

@@ -53,7 +53,9 @@ class Gate(StateWriter):
         alpha, beta = self.gate(tensordict)
         shape = (*tensordict.batch_size, 1)
         for key, value in ((self.alpha_key, alpha), (self.beta_key, beta)):
-            tensordict.set(key, value.to(torch.float32).expand(shape))
+            if value.dtype != torch.float32:
+                value = value.to(torch.float32)
+            tensordict.set(key, value if value.shape == shape else value.expand(shape))
         return tensordict
 
     def _new_specs(self, shape, device):
@@ -144,10 +146,12 @@ class VarianceGate(Gate):
         _expect(eps > 0, "eps", "> 0", eps)
         super().__init__([std_key], alpha_key, beta_key)
         self.eps, self.std_key = float(eps), std_key
+        self.register_buffer("eps_tensor", torch.tensor([self.eps]), persistent=False)
 
     def gate(self, tensordict):
         std = self._read(tensordict, self.std_key)  # [*B, D]
-        beta = (std.amin(-1, keepdim=True) <= self.eps).to(torch.float32)  # [*B, 1]
+        eps = self.eps_tensor if self.eps_tensor.dtype == std.dtype else self.eps_tensor.to(std.dtype)
+        beta = (std.amin(-1, keepdim=True) <= eps).to(torch.float32)  # [*B, 1]
         return torch.ones_like(beta), beta
 
     def extra_repr(self):
