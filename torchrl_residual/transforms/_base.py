@@ -9,6 +9,8 @@ TorchRL conventions this module encodes once, so the transforms do not rediscove
 * On a partial reset the framework (``EnvBase._update_during_reset``) keeps the rows that are not reset,
   so a transform may write fresh values for every row; the private ``"_reset"`` mask is read only in
   :func:`reset_mask`, for transforms that want to skip expensive work on rows that are not reset.
+* Inverse-only transforms (``InverseComposition``) declare the agent's action spec in
+  ``transform_action_spec`` (it receives the ``Composite``, not the leaf) and leave the forward path alone.
 * Only flat keys (``"action"``, ``"done"``) are supported, not MARL nested keys.
 """
 
@@ -18,10 +20,10 @@ from collections.abc import Mapping
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Composite, TensorSpec
+from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
-__all__ = ["reset_mask", "require_key", "StateWriter"]
+__all__ = ["reset_mask", "require_key", "check_spec_key", "StateWriter", "InverseComposition"]
 
 
 def reset_mask(tensordict: TensorDictBase | None, batch_size: torch.Size) -> torch.Tensor:
@@ -104,3 +106,117 @@ class StateWriter(Transform):
         for key in self.state_keys:
             input_spec["full_state_spec", key] = specs[key].clone()
         return input_spec
+
+
+def as_like(tensor: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``tensor`` in ``like``'s dtype and device (itself when it already is)."""
+    return tensor if tensor.dtype == like.dtype and tensor.device == like.device else tensor.to(like)
+
+
+class InverseComposition(Transform):
+    """Base of the inverse-only compositions: the agent's action in, the env's action out.
+
+    It declares the policy-side action spec ``Bounded(-1, 1)`` (subclasses give its size), keeps the env
+    action's bounds, records the env action under ``record_key`` on reset and step, and checks the gate's
+    keys at spec time. Subclasses implement :meth:`compose`.
+    """
+
+    def __init__(self, action_key: str, record_key: str | None, alpha_key: str | None, beta_key: str | None):
+        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
+        self.action_key, self.record_key = action_key, record_key
+        self.alpha_key, self.beta_key = alpha_key, beta_key
+        self._low = self._high = None
+
+    # -- specs ------------------------------------------------------------------------------------------
+    def _policy_dim(self, env_leaf) -> int:
+        raise NotImplementedError
+
+    def _check_env_leaf(self, env_leaf) -> None:
+        pass
+
+    def _read_bounds(self, env_leaf) -> None:
+        space = getattr(env_leaf, "space", None)
+        if space is not None and hasattr(space, "low"):
+            self._low, self._high = space.low.clone(), space.high.clone()
+
+    def transform_action_spec(self, action_spec: Composite) -> Composite:
+        env_leaf = action_spec[self.action_key]
+        self._check_env_leaf(env_leaf)
+        self._read_bounds(env_leaf)
+        action_spec[self.action_key] = Bounded(
+            -1.0,
+            1.0,
+            shape=(*env_leaf.shape[:-1], self._policy_dim(env_leaf)),
+            dtype=env_leaf.dtype,
+            device=env_leaf.device,
+        )
+        return action_spec
+
+    def _env_leaf(self):
+        return self.parent.full_action_spec[self.action_key] if self.parent is not None else None
+
+    def _check_obs_spec(self, observation_spec: Composite) -> None:
+        for key in (self.alpha_key, self.beta_key):
+            if key is not None:
+                check_spec_key(observation_spec, key, type(self).__name__, 1)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        self._check_obs_spec(observation_spec)
+        if self.record_key is not None:
+            env_leaf = self._env_leaf()
+            dim = env_leaf.shape[-1] if env_leaf is not None else self._record_dim()
+            observation_spec[self.record_key] = Unbounded(
+                shape=(*observation_spec.shape, dim), dtype=torch.float32, device=observation_spec.device
+            )
+        return observation_spec
+
+    def _record_dim(self) -> int:
+        raise NotImplementedError
+
+    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The env action's ``(low, high)`` in ``like``'s dtype, ``(None, None)`` for an unbounded action."""
+        if self._low is None and self.parent is not None:
+            self._read_bounds(self._env_leaf())
+        if self._low is None:
+            return None, None
+        return as_like(self._low, like), as_like(self._high, like)
+
+    def _gate(self, tensordict: TensorDictBase, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(alpha, beta)`` ``[*B, 1]`` in ``like``'s dtype; a key set to ``None`` reads as 1."""
+        name = type(self).__name__
+        if self.alpha_key is None or self.beta_key is None:
+            one = torch.ones((*like.shape[:-1], 1), dtype=like.dtype, device=like.device)
+        alpha = (
+            one if self.alpha_key is None else as_like(require_key(tensordict, self.alpha_key, name, 1), like)
+        )
+        beta = (
+            one if self.beta_key is None else as_like(require_key(tensordict, self.beta_key, name, 1), like)
+        )
+        return alpha, beta
+
+    # -- forward path: only the record -------------------------------------------------------------------
+    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
+        return next_tensordict
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        if self.record_key is not None:  # tensordict is what the base env received (post-inverse)
+            next_tensordict.set(self.record_key, tensordict.get(self.action_key).to(torch.float32))
+        return next_tensordict
+
+    def _reset_record(self, tensordict_reset: TensorDictBase) -> torch.Tensor:
+        raise NotImplementedError
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        if self.record_key is not None:
+            tensordict_reset.set(self.record_key, self._reset_record(tensordict_reset).to(torch.float32))
+        return tensordict_reset
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        return tensordict
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        residual = require_key(tensordict, self.action_key, type(self).__name__)
+        return tensordict.set(self.action_key, self.compose(tensordict, residual))
+
+    def compose(self, tensordict: TensorDictBase, residual: torch.Tensor) -> torch.Tensor:
+        raise NotImplementedError

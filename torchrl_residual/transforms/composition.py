@@ -14,21 +14,14 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import Bounded, Composite, Unbounded
-from torchrl.envs.transforms import Transform
 
 from ..geometry import quat_exp, quat_multiply, quat_slerp
-from ._base import check_spec_key, require_key
+from ._base import InverseComposition, as_like, check_spec_key, require_key
 
 __all__ = ["PoseComposition", "ResidualAction"]
 
 UNIT_TOLERANCE = 1e-3
 """A quaternion counts as unit when its norm lies in ``[1 - UNIT_TOLERANCE, 1 + UNIT_TOLERANCE]``."""
-
-
-def _as(tensor: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """``tensor`` in ``like``'s dtype and device (itself when it already is)."""
-    return tensor if tensor.dtype == like.dtype and tensor.device == like.device else tensor.to(like)
 
 
 def _limits(value: float | Sequence[float], name: str) -> torch.Tensor:
@@ -55,107 +48,7 @@ def gated_slerp(c_q: torch.Tensor, n_q: torch.Tensor, alpha: torch.Tensor) -> to
     return torch.where(inside, quat_slerp(c_q, n_q, alpha.clamp(0.0, 1.0)), end)
 
 
-class _InverseComposition(Transform):
-    """Common part: the policy-side action spec, env bounds, recording the env action, key checks."""
-
-    def __init__(self, action_key: str, record_key: str | None, alpha_key: str | None, beta_key: str | None):
-        super().__init__(in_keys=[], out_keys=[], in_keys_inv=[action_key], out_keys_inv=[action_key])
-        self.action_key, self.record_key = action_key, record_key
-        self.alpha_key, self.beta_key = alpha_key, beta_key
-        self._low = self._high = None
-
-    # -- specs ------------------------------------------------------------------------------------------
-    def _policy_dim(self, env_leaf) -> int:
-        raise NotImplementedError
-
-    def _check_env_leaf(self, env_leaf) -> None:
-        pass
-
-    def _read_bounds(self, env_leaf) -> None:
-        space = getattr(env_leaf, "space", None)
-        if space is not None and hasattr(space, "low"):
-            self._low, self._high = space.low.clone(), space.high.clone()
-
-    def transform_action_spec(self, action_spec: Composite) -> Composite:
-        env_leaf = action_spec[self.action_key]
-        self._check_env_leaf(env_leaf)
-        self._read_bounds(env_leaf)
-        action_spec[self.action_key] = Bounded(
-            -1.0,
-            1.0,
-            shape=(*env_leaf.shape[:-1], self._policy_dim(env_leaf)),
-            dtype=env_leaf.dtype,
-            device=env_leaf.device,
-        )
-        return action_spec
-
-    def _env_leaf(self):
-        return self.parent.full_action_spec[self.action_key] if self.parent is not None else None
-
-    def _check_obs_spec(self, observation_spec: Composite) -> None:
-        for key in (self.alpha_key, self.beta_key):
-            if key is not None:
-                check_spec_key(observation_spec, key, type(self).__name__, 1)
-
-    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        self._check_obs_spec(observation_spec)
-        if self.record_key is not None:
-            env_leaf = self._env_leaf()
-            dim = env_leaf.shape[-1] if env_leaf is not None else self._record_dim()
-            observation_spec[self.record_key] = Unbounded(
-                shape=(*observation_spec.shape, dim), dtype=torch.float32, device=observation_spec.device
-            )
-        return observation_spec
-
-    def _record_dim(self) -> int:
-        raise NotImplementedError
-
-    def _bounds(self, like: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """The env action's ``(low, high)`` in ``like``'s dtype, ``(None, None)`` for an unbounded action."""
-        if self._low is None and self.parent is not None:
-            self._read_bounds(self._env_leaf())
-        if self._low is None:
-            return None, None
-        return _as(self._low, like), _as(self._high, like)
-
-    def _gate(self, tensordict: TensorDictBase, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(alpha, beta)`` ``[*B, 1]`` in ``like``'s dtype; a key set to ``None`` reads as 1."""
-        name = type(self).__name__
-        if self.alpha_key is None or self.beta_key is None:
-            one = torch.ones((*like.shape[:-1], 1), dtype=like.dtype, device=like.device)
-        alpha = one if self.alpha_key is None else _as(require_key(tensordict, self.alpha_key, name, 1), like)
-        beta = one if self.beta_key is None else _as(require_key(tensordict, self.beta_key, name, 1), like)
-        return alpha, beta
-
-    # -- forward path: only the record -------------------------------------------------------------------
-    def _call(self, next_tensordict: TensorDictBase) -> TensorDictBase:
-        return next_tensordict
-
-    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        if self.record_key is not None:  # tensordict is what the base env received (post-inverse)
-            next_tensordict.set(self.record_key, tensordict.get(self.action_key).to(torch.float32))
-        return next_tensordict
-
-    def _reset_record(self, tensordict_reset: TensorDictBase) -> torch.Tensor:
-        raise NotImplementedError
-
-    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        if self.record_key is not None:
-            tensordict_reset.set(self.record_key, self._reset_record(tensordict_reset).to(torch.float32))
-        return tensordict_reset
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        return tensordict
-
-    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
-        residual = require_key(tensordict, self.action_key, type(self).__name__)
-        return tensordict.set(self.action_key, self.compose(tensordict, residual))
-
-    def compose(self, tensordict: TensorDictBase, residual: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
-
-
-class PoseComposition(_InverseComposition):
+class PoseComposition(InverseComposition):
     r"""Composes the agent's 6-D residual with the nominal pose into the env's desired pose (Sec. III-F).
 
     With the current end-effector pose :math:`c`, the nominal :math:`n` and the residual
@@ -256,7 +149,7 @@ class PoseComposition(_InverseComposition):
                 f"PoseComposition: residual {self.action_key!r} must be [*B, 6], got {tuple(residual.shape)}"
             )
         c = require_key(tensordict, self.current_pose_key, "PoseComposition", 7)  # [*B, 7]
-        n = _as(require_key(tensordict, self.nominal_key, "PoseComposition", 7), c)  # [*B, 7]
+        n = as_like(require_key(tensordict, self.nominal_key, "PoseComposition", 7), c)  # [*B, 7]
         alpha, beta = self._gate(tensordict, c)  # [*B, 1] each
         alpha_all, beta_all = self._read_step(c, n, alpha, beta)
         # the interpolant [c_p + alpha (n_p - c_p), slerp(c_q, n_q, alpha)]: an end point itself where every
@@ -267,15 +160,15 @@ class PoseComposition(_InverseComposition):
             p = torch.lerp(c[..., :3], n[..., :3], alpha)  # [*B, 3], exact at alpha = 0 and 1
             interp = torch.cat([p, gated_slerp(c[..., 3:], n[..., 3:], alpha)], -1)  # [*B, 7]
         if beta_all == 0.0:  # the residual does not act: the env receives the interpolant
-            return _as(self._clip(interp.clone() if interp is c or interp is n else interp), residual)
+            return as_like(self._clip(interp.clone() if interp is c or interp is n else interp), residual)
         # [beta dp, beta dnu / 2] with the residual clipped to [-1, 1]
-        delta = _as(residual, c).clamp(-1.0, 1.0) * _as(self.max_delta_half, c)  # [*B, 6]
+        delta = as_like(residual, c).clamp(-1.0, 1.0) * as_like(self.max_delta_half, c)  # [*B, 6]
         if beta_all != 1.0:
             delta = beta * delta
         # p_des = interp_p + beta dp, q_des = exp(beta dnu) ∘ interp_q, exp(beta dnu) = quat_exp(beta dnu / 2)
         p_des = interp[..., :3] + delta[..., :3]  # [*B, 3]
         q_des = quat_multiply(quat_exp(delta[..., 3:]), interp[..., 3:])  # [*B, 4]
-        return _as(self._clip(torch.cat([p_des, q_des], -1)), residual)  # [*B, 7]
+        return as_like(self._clip(torch.cat([p_des, q_des], -1)), residual)  # [*B, 7]
 
     def _read_step(self, current, nominal, alpha, beta) -> tuple[float | None, float | None]:
         """Check the quaternions and read the gate's kind, in one host read for the whole batch.
@@ -319,7 +212,7 @@ class PoseComposition(_InverseComposition):
         return f"max_delta_pos={self.max_delta_pos.tolist()}, max_delta_rot={self.max_delta_rot.tolist()}"
 
 
-class ResidualAction(_InverseComposition):
+class ResidualAction(InverseComposition):
     r"""Gated residual for any continuous action vector (Silver et al. 2018, with the paper's alpha/beta).
 
     .. math::
