@@ -4,11 +4,11 @@
 # Types, defaults and ranges: torchrl_residual.training.config (TrainConfig), checked once at start-up.
 defaults:
   - train_schema
+  - _self_                 # first: a group option may set keys of this file (agent=directional does)
   - adaptation: variance   # nominal | always | variance | distance | time | delayed
   - env: ubongo            # ubongo (MuJoCo Panda) | toy (physics-free PoseLagEnv, for smoke tests)
-  - agent: sac
+  - agent: sac             # sac (the paper) | directional | sac_directional
   - logger: wandb          # wandb (offline by default) | csv | none
-  - _self_
 
 seed: 0
 total_frames: 6000          # policy steps of one trial; 100 steps per episode -> 60 episodes
@@ -27,7 +27,7 @@ residual:                   # the residual stack (torchrl_residual.transforms), 
   nominal_steps: 80         # policy steps over which the ProMP phase runs 0 -> 1
   cond_std: 0.001           # metres, std of the conditioning on the observed start
   include_phase: true       # observation = ee_pose (7) + phase (1)
-  obs_position_scale: 0.01  # the agent sees (ee_pose - ee goal pose) / scale: positions in cm ...
+  obs_position_scale: [0.01, 0.01, 0.01]  # the agent sees (ee_pose - ee goal pose) / scale: x, y, z in cm ...
   obs_orientation_scale: 0.01  # ... and quaternion components in units of about 1.15 degrees
 
 collector:

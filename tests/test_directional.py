@@ -13,7 +13,7 @@ from torchrl.data import Bounded
 from torchrl_residual.geometry import axis_angle_to_quat
 from torchrl_residual.training import train, validate_config
 from torchrl_residual.training.config import SACDirectionalConfig, TargetConfig
-from torchrl_residual.training.directional import DirectionalTargets, directional_target
+from torchrl_residual.training.directional import DirectionalTargets, directional_target, pose_error
 from torchrl_residual.training.sac import SACDirectionalLearner
 
 IDENTITY_Q = torch.tensor([1.0, 0, 0, 0])
@@ -26,52 +26,51 @@ def _pose(p, q=IDENTITY_Q):
 
 
 def _episode(ee, setpoint, nominal, alpha, beta):
-    """Arrays of directional_target for T steps: ee [T + 1] poses, the others [T]."""
+    """Arrays of directional_target for T steps: ee [T + 1] poses (the error's), the others [T]."""
     T = len(setpoint)
     return {
-        "action": torch.zeros(T, 6),
         "setpoint": torch.stack(setpoint),
-        "ee": torch.stack(ee),
+        "ee": torch.stack(ee[:T]),
         "nominal": torch.stack(nominal),
         "alpha": torch.tensor(alpha, dtype=torch.float32).reshape(T, 1),
         "beta": torch.tensor(beta, dtype=torch.float32).reshape(T, 1),
-    }
+    }, torch.stack(ee)
 
 
 def test_target_with_the_nominal_kept_is_the_set_point_offset_plus_the_scaled_error():
     # alpha = beta = 1: the set-point was the nominal n plus 4 mm of residual in x (a = 0.4)
     n = _pose([0.0, 0.0, 0.1])
-    ep = _episode(
+    ep, ee = _episode(
         ee=[_pose([-0.004, 0.002, 0.1]), _pose([-0.002, 0.002, 0.1]), _pose([-0.001, 0.001, 0.1])],
         setpoint=[_pose([0.004, 0.0, 0.1]), _pose([0.004, 0.0, 0.1])],
         nominal=[n, n],
         alpha=[1.0, 1.0],
         beta=[1.0, 1.0],
     )
-    target, weight = directional_target(
-        **ep, reference=torch.stack([n] * 3), gain=GAIN, max_delta=MAX_DELTA, lead=1
-    )
+    error = pose_error(n.expand(3, 7), ee)
+    target, weight = directional_target(error, **ep, gain=GAIN, max_delta=MAX_DELTA, lead=1)
     # e_{t+1} = n - c_{t+1}: (0.002, -0.002, 0) at t = 0, (0.001, -0.001, 0) at t = 1 (the last pose)
     # a* = (0.004 + 0.5 e) / 0.01
     torch.testing.assert_close(target[0], torch.tensor([0.5, -0.1, 0.0, 0, 0, 0]))
     torch.testing.assert_close(target[1], torch.tensor([0.45, -0.05, 0.0, 0, 0, 0]))
     torch.testing.assert_close(weight, torch.ones(2))
+    per_axis = torch.tensor([2.0, 0.5, 1.0, 1.0, 1.0, 1.0])  # G per axis: x corrected 4x as much as y
+    target, _ = directional_target(error, **ep, gain=per_axis, max_delta=MAX_DELTA, lead=1)
+    torch.testing.assert_close(target[0, :2], torch.tensor([0.8, -0.1]))  # (0.004 + 2 * 0.002) / 0.01
 
 
 def test_target_without_the_nominal_starts_from_the_current_pose_and_beta_scales_it():
     # alpha = 0 (the residual acts alone): the set-point is c + beta dp; beta = 0.5, and one closed step
     c0, c1 = _pose([0.01, 0.0, 0.05]), _pose([0.012, 0.0, 0.05])
-    ep = _episode(
+    ep, ee = _episode(
         ee=[c0, c1, c1],
         setpoint=[_pose([0.012, 0.0, 0.05]), _pose([0.02, 0.0, 0.05])],
         nominal=[_pose([0.5, 0.5, 0.5])] * 2,  # ignored where alpha = 0
         alpha=[0.0, 0.0],
         beta=[0.5, 0.0],
     )
-    goal = _pose([0.0, 0.0, 0.05])
-    target, weight = directional_target(
-        **ep, reference=goal.expand(3, 7), gain=GAIN, max_delta=MAX_DELTA, lead=0
-    )
+    error = pose_error(_pose([0.0, 0.0, 0.05]).expand(3, 7), ee)
+    target, weight = directional_target(error, **ep, gain=GAIN, max_delta=MAX_DELTA, lead=0)
     # t = 0: s* = 0.012 + 0.5 (0 - 0.01) = 0.007; dp = (0.007 - 0.01) / 0.5 = -0.006 -> a* = -0.6
     torch.testing.assert_close(target[0, :3], torch.tensor([-0.6, 0.0, 0.0]))
     assert weight.tolist() == [0.5, 0.0]  # beta = 0: the residual did not reach the env
@@ -80,23 +79,63 @@ def test_target_without_the_nominal_starts_from_the_current_pose_and_beta_scales
 def test_target_rotates_back_towards_the_reference_and_clips():
     theta = 0.04
     tilted = axis_angle_to_quat(torch.tensor([0.0, 0.0, theta]))  # the end-effector is turned by +theta
-    ep = _episode(
+    ep, ee = _episode(
         ee=[_pose([0, 0, 0.1], tilted)] * 2,
         setpoint=[_pose([0, 0, 0.1])],
         nominal=[_pose([0, 0, 0.1])],
         alpha=[1.0],
         beta=[1.0],
     )
-    reference = _pose([0, 0, 0.1]).expand(2, 7)
-    target, _ = directional_target(**ep, reference=reference, gain=GAIN, max_delta=MAX_DELTA, lead=1)
+    error = pose_error(_pose([0, 0, 0.1]).expand(2, 7), ee)
+    torch.testing.assert_close(error[0], torch.tensor([0.0, 0, 0, 0, 0, -theta]))
+    target, _ = directional_target(error, **ep, gain=GAIN, max_delta=MAX_DELTA, lead=1)
     torch.testing.assert_close(target[0, 3:], torch.tensor([0.0, 0.0, -0.5 * theta / 0.1]))  # -0.2
-    far = _pose([0.1, 0, 0.1]).expand(2, 7)  # 10 cm away: the target saturates at the residual's box
-    target, _ = directional_target(**ep, reference=far, gain=GAIN, max_delta=MAX_DELTA, lead=1)
+    far = pose_error(_pose([0.1, 0, 0.1]).expand(2, 7), ee)  # 10 cm away: the target saturates at the box
+    target, _ = directional_target(far, **ep, gain=GAIN, max_delta=MAX_DELTA, lead=1)
     assert target[0, 0] == 1.0
 
 
+def test_the_error_is_the_interest_objects_to_its_goal_or_the_end_effectors():
+    interest = [_pose([0.003, 0.0, 0.02]), _pose([0.001, 0.0, 0.01])]  # the interest object in T
+    ee = [_pose([0.003, 0.0, 0.1]), _pose([0.001, 0.0, 0.09])]
+    episode = TensorDict(
+        {
+            "interest_pose": interest[0].unsqueeze(0),
+            "ee_pose": ee[0].unsqueeze(0),
+            "nominal_pose": _pose([0.0, 0.0, 0.08]).unsqueeze(0),
+            "next": {
+                "interest_pose": interest[1].unsqueeze(0),
+                "ee_pose": ee[1].unsqueeze(0),
+                "nominal_pose": _pose([0.0, 0.0, 0.07]).unsqueeze(0),
+                "terminated": torch.zeros(1, 1, dtype=torch.bool),
+            },
+        },
+        [1],
+    )
+    goal, ee_goal = _pose([0, 0, 0]), _pose([0, 0, 0.08])
+
+    def error(reference):
+        return DirectionalTargets(TargetConfig(reference=reference), MAX_DELTA, goal, ee_goal).episode_error(
+            episode
+        )
+
+    torch.testing.assert_close(
+        error("interest_goal")[:, :3], torch.tensor([[-0.003, 0, -0.02], [-0.001, 0, -0.01]])
+    )
+    torch.testing.assert_close(
+        error("ee_goal")[:, :3], torch.tensor([[-0.003, 0, -0.02], [-0.001, 0, -0.01]])
+    )
+    torch.testing.assert_close(
+        error("ee_nominal")[:, :3], torch.tensor([[-0.003, 0, -0.02], [-0.001, 0, -0.02]])
+    )
+    store = DirectionalTargets(
+        TargetConfig(gain=0.5, response=[0.25, 0.5, 1, 1, 1, 1]), MAX_DELTA, goal, ee_goal
+    )
+    torch.testing.assert_close(store.gain, torch.tensor([2.0, 1.0, 0.5, 0.5, 0.5, 0.5]))  # G = L / response
+
+
 def test_targets_are_stored_per_finished_episode_across_collector_batches():
-    store = DirectionalTargets(TargetConfig(keep_episodes=2), MAX_DELTA, _pose([0, 0, 0]))
+    store = DirectionalTargets(TargetConfig(keep_episodes=2), MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1]))
 
     def batch(T, done_at):
         done = torch.zeros(T, 1, dtype=torch.bool)
@@ -106,12 +145,19 @@ def test_targets_are_stored_per_finished_episode_across_collector_batches():
         return TensorDict(
             {
                 "observation": torch.arange(T, dtype=torch.float32).unsqueeze(-1),
-                "action": torch.zeros(T, 6),
                 "ee_pose": poses,
+                "interest_pose": poses,
                 "nominal_pose": poses,
                 "alpha": torch.ones(T, 1),
                 "beta": torch.ones(T, 1),
-                "next": {"ee_pose": poses, "nominal_pose": poses, "env_action": poses, "done": done},
+                "next": {
+                    "ee_pose": poses,
+                    "interest_pose": poses,
+                    "nominal_pose": poses,
+                    "env_action": poses,
+                    "done": done,
+                    "terminated": done.clone(),
+                },
             },
             [T],
         )
@@ -121,7 +167,9 @@ def test_targets_are_stored_per_finished_episode_across_collector_batches():
     assert [e.shape[0] for e in store.episodes] == [8, 2] and store.open is None
     store.add(batch(3, [2]))
     assert [e.shape[0] for e in store.episodes] == [2, 3]  # keep_episodes = 2: the oldest left
-    restored = DirectionalTargets(TargetConfig(keep_episodes=2), MAX_DELTA, _pose([0, 0, 0]))
+    restored = DirectionalTargets(
+        TargetConfig(keep_episodes=2), MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1])
+    )
     restored.load_state_dict(store.state_dict())
     assert len(restored) == 5 and restored.sample(4).shape == (4,)
 
@@ -129,7 +177,8 @@ def test_targets_are_stored_per_finished_episode_across_collector_batches():
 def test_sac_actor_term_pulls_the_mean_towards_the_targets():
     torch.manual_seed(0)
     cfg = SACDirectionalConfig(weight=100.0, batch_size=32, init_random_frames=0)
-    learner = SACDirectionalLearner(cfg, 3, Bounded(-1.0, 1.0, shape=(6,)), 1000, MAX_DELTA, _pose([0, 0, 0]))
+    spec, goal = Bounded(-1.0, 1.0, shape=(6,)), _pose([0, 0, 0])
+    learner = SACDirectionalLearner(cfg, 3, spec, 1000, MAX_DELTA, goal, goal)
     obs = torch.randn(64, 3)
     target = torch.full((64, 6), 0.5)
     learner.targets.episodes.append(
@@ -168,6 +217,8 @@ TOY = [
     "progress=false",
     "residual.nominal_steps=15",
     "adaptation=always",
+    "agent.target.lead=2",  # the toy closes half its pose error per step: 75 % two steps after a step
+    "agent.target.response=[0.75,0.75,0.75,0.75,0.75,0.75]",
     "eval.episodes=5",
     "eval.every_frames=100",
     "checkpoint.every_frames=0",
@@ -220,10 +271,11 @@ def test_resume_continues_the_learner_and_its_targets(tmp_path):
 @pytest.mark.parametrize(
     "override, key",
     [
-        ("agent.target.gain_pos=0", "agent.target.gain_pos"),
-        ("agent.target.gain_rot=-1", "agent.target.gain_rot"),
+        ("agent.target.gain=0", "agent.target.gain"),
+        ("agent.target.response=[1,1,1]", "agent.target.response"),
+        ("agent.target.response=[1,1,1,1,1,0]", "agent.target.response"),
         ("agent.target.lead=-1", "agent.target.lead"),
-        ("agent.target.reference=ahead", "agent.target.reference"),
+        ("agent.target.reference=goal", "agent.target.reference"),
         ("agent.target.keep_episodes=0", "agent.target.keep_episodes"),
         ("agent.noise=-0.1", "agent.noise"),
         ("agent.hidden=[]", "agent.hidden"),
@@ -238,6 +290,7 @@ def test_bad_values_name_the_key(override, key):
 def test_sac_directional_config_extends_the_papers_sac():
     cfg = validate_config(_cfg("agent=sac_directional"))
     assert cfg.agent.gamma == 0.99 and cfg.agent.lr == 3e-4 and cfg.agent.weight == 10.0
-    assert cfg.agent.target.lead == 3 and math.isclose(cfg.agent.target.gain_pos, 0.5)
+    assert cfg.agent.target.lead == 5 and math.isclose(cfg.agent.target.gain, 1.0)
+    assert cfg.residual.obs_position_scale == [0.002, 0.002, 0.01]  # the lateral axes in 2 mm units
     with pytest.raises(ValueError, match=r"^agent\.weight:"):
         validate_config(_cfg("agent=sac_directional", "agent.weight=-1"))

@@ -326,14 +326,18 @@ def test_train_py_help_lists_the_groups():
 
 
 def test_observation_is_the_pose_relative_to_the_goal_in_scaled_units():
-    scales = ("residual.obs_position_scale=0.01", "residual.obs_orientation_scale=0.02")
+    scales = ("residual.obs_position_scale=[0.01,0.02,0.01]", "residual.obs_orientation_scale=0.02")
     _, env = _toy_env("adaptation=always", *scales)
     td = env.rollout(5)
     goal = torch.tensor([0, 0, 0, 1, 0, 0, 0.0])  # toy env: goal at the origin (identity), no grasp
     pose = td["ee_pose"]
-    expected = torch.cat([(pose[:, :3] - goal[:3]) / 0.01, (pose[:, 3:] - goal[3:]) / 0.02], -1)
+    position_scale = torch.tensor([0.01, 0.02, 0.01])  # per axis
+    expected = torch.cat([(pose[:, :3] - goal[:3]) / position_scale, (pose[:, 3:] - goal[3:]) / 0.02], -1)
     torch.testing.assert_close(td["observation"][:, :7], expected)
     torch.testing.assert_close(td["observation"][:, 7], td["phase"][:, 0])
+    for bad in ("[0.01,0.01]", "[0.01,0,0.01]", "0.01"):
+        with pytest.raises(ValueError, match=r"^residual\.obs_position_scale:"):
+            validate_config(_cfg("env=toy", f"residual.obs_position_scale={bad}"))
 
 
 if __name__ == "__main__":

@@ -1,14 +1,21 @@
+# @package _global_
 # The directional residual learner (torchrl_residual.training.directional): a feedback policy regressed onto
 # the directional targets of the last episodes. Schema and checks: training.config.DirectionalConfig.
-name: directional
-hidden: [128, 128]
-lr: 1.0e-3                  # Adam
-updates_per_episode: 200
-batch_size: 256
-noise: 0.1                  # std of the exploration noise on the residual in [-1, 1]
-target:
-  reference: nominal        # nominal | goal: the pose the end-effector's error is taken to
-  lead: 3                   # d: steps between a set-point change and the error it answers
-  gain_pos: 0.5             # L: set-point metres per metre of position error
-  gain_rot: 0.5             # L: set-point radians per radian of orientation error
-  keep_episodes: 20
+agent:
+  name: directional
+  hidden: [128, 128]
+  lr: 1.0e-3                # Adam
+  updates_per_episode: 200
+  batch_size: 256
+  noise: 0.1                # std of the exploration noise on the residual in [-1, 1]
+  target:
+    reference: interest_goal  # interest_goal | ee_goal | ee_nominal: whose error, to what
+    lead: 5                 # d: steps between a set-point change and the error it answers
+    gain: 1.0               # L: G = L / response, a full Newton step through the measured response
+    response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]  # pose change 5 steps after a set-point step, per axis
+    keep_episodes: 20
+
+# the lateral position in units of 2 mm: a few-mm lateral offset decides the insertion, and in cm it is an
+# input difference the policy does not resolve
+residual:
+  obs_position_scale: [0.002, 0.002, 0.01]

@@ -1,14 +1,19 @@
+# @package _global_
 # The paper's SAC with the directional term weight * ||tanh(loc(s)) - a*(s)||^2 in the actor loss
 # (training.sac.SACDirectionalLearner). Schema and checks: training.config.SACDirectionalConfig.
 defaults:
-  - sac
+  - /agent/sac@agent
   - _self_
 
-name: sac_directional
-weight: 10.0                # lambda
-target:
-  reference: nominal
-  lead: 3
-  gain_pos: 0.5
-  gain_rot: 0.5
-  keep_episodes: 20
+agent:
+  name: sac_directional
+  weight: 10.0              # lambda
+  target:
+    reference: interest_goal
+    lead: 5
+    gain: 1.0
+    response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]
+    keep_episodes: 20
+
+residual:
+  obs_position_scale: [0.002, 0.002, 0.01]

@@ -102,7 +102,8 @@ class ResidualConfig:
 
     The residual is ``[-1, 1]^6`` scaled to ``max_delta_pos`` (metres per axis) and ``max_delta_rot``
     (radians per axis-angle coordinate). The agent sees ``(ee_pose - ee goal pose) / scale``: positions in
-    units of ``obs_position_scale`` metres, quaternion components in units of ``obs_orientation_scale``.
+    units of ``obs_position_scale`` metres per axis, quaternion components in units of
+    ``obs_orientation_scale``.
     """
 
     max_delta_pos: float = bounded(0.015, gt=0.0)
@@ -110,8 +111,14 @@ class ResidualConfig:
     nominal_steps: int = bounded(80, ge=1)  # policy steps over which the ProMP phase runs 0 -> 1
     cond_std: float = bounded(0.001, gt=0.0)  # metres, std of the conditioning on the observed start
     include_phase: bool = True  # observation = ee_pose (7) + phase (1)
-    obs_position_scale: float = bounded(0.01, gt=0.0)
+    obs_position_scale: list[float] = field(default_factory=lambda: [0.01, 0.01, 0.01])  # x, y, z
     obs_orientation_scale: float = bounded(0.01, gt=0.0)
+
+    def check(self) -> list[tuple[str, str]]:
+        scale = self.obs_position_scale
+        if len(scale) != 3 or not all(v > 0 for v in scale):
+            return [("obs_position_scale", f"expected 3 numbers > 0 (x, y, z), got {scale}")]
+        return []
 
 
 @dataclass
@@ -214,14 +221,26 @@ class SACConfig:
 @dataclass
 class TargetConfig:
     """The directional target of a step (:func:`~torchrl_residual.training.directional.directional_target`):
-    the set-point the env received, moved by ``gain`` times the end-effector's pose error to ``reference``
-    ``lead`` steps later, mapped back through the gate's composition to a residual."""
+    the set-point the env received, moved by ``G e``, the pose error to ``reference`` ``lead`` steps later
+    times the gains ``G = gain / response`` (a damped Newton step through the controller's measured response),
+    mapped back through the gate's composition to a residual.
 
-    reference: str = one_of("nominal", ("nominal", "goal"))
-    lead: int = bounded(3, ge=0)  # d: policy steps between a set-point change and the pose error it answers
-    gain_pos: float = bounded(0.5, gt=0.0)  # L: set-point metres per metre of position error
-    gain_rot: float = bounded(0.5, gt=0.0)  # L: set-point radians per radian of orientation error
+    ``response`` is the fraction of a set-point step that the pose shows ``lead`` steps later, per axis
+    (x, y, z, then rotations about x, y, z), measured by a step response of the low-gain env
+    (``docs/learners.md``): a dead time of about one step, then a first-order rise; the rotations are 3 to
+    10 times slower than the positions.
+    """
+
+    reference: str = one_of("interest_goal", ("interest_goal", "ee_goal", "ee_nominal"))
+    lead: int = bounded(5, ge=0)  # d: policy steps between a set-point change and the error it answers
+    gain: float = bounded(1.0, gt=0.0)  # L: 1 is a full Newton step
+    response: list[float] = field(default_factory=lambda: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17])
     keep_episodes: int = bounded(20, ge=1)  # the targets of the last N episodes are regressed on
+
+    def check(self) -> list[tuple[str, str]]:
+        if len(self.response) != 6 or not all(r > 0 for r in self.response):
+            return [("response", f"expected 6 numbers > 0, got {self.response}")]
+        return []
 
 
 @dataclass

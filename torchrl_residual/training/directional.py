@@ -45,18 +45,29 @@ from torchrl_residual.geometry import (
 
 from .config import DirectionalConfig, TargetConfig
 
-__all__ = ["directional_target", "DirectionalTargets", "DirectionalLearner"]
+__all__ = ["pose_error", "directional_target", "DirectionalTargets", "DirectionalLearner"]
 
 #: What an episode's targets are computed from.
-_EPISODE_KEYS = ("observation", "action", "ee_pose", "nominal_pose", "alpha", "beta", ("next", "ee_pose"),
-                 ("next", "nominal_pose"), ("next", "env_action"), ("next", "done"))  # fmt: skip
+_POSES = ("ee_pose", "interest_pose", "nominal_pose")
+_EPISODE_KEYS = (
+    "observation",
+    "alpha",
+    "beta",
+    *_POSES,
+    *(("next", k) for k in (*_POSES, "env_action", "done", "terminated")),
+)
+
+
+def pose_error(reference: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """``(r_p - c_p, r_q ⊖ c_q)`` ``[*B, 6]`` of a reference and a pose ``[*B, 7]`` (rotation vector)."""
+    rotation = quat_difference(quat_normalize(reference[..., 3:]), quat_normalize(pose[..., 3:]))
+    return torch.cat([reference[..., :3] - pose[..., :3], rotation], -1)
 
 
 def directional_target(
-    action: torch.Tensor,
+    error: torch.Tensor,
     setpoint: torch.Tensor,
     ee: torch.Tensor,
-    reference: torch.Tensor,
     nominal: torch.Tensor,
     alpha: torch.Tensor,
     beta: torch.Tensor,
@@ -68,30 +79,36 @@ def directional_target(
     """The directional targets ``a* [T, 6]`` of one episode and their weights ``beta [T]`` (module doc).
 
     Args:
-        action: the executed residual ``[T, 6]`` in ``[-1, 1]`` (only its shape is read).
+        error: the pose error to the reference before each step and after the last ``[T + 1, 6]``
+            (:func:`pose_error`).
         setpoint: the pose the env received at each step ``[T, 7]`` (``("next", "env_action")``).
-        ee: the end-effector pose before each step and after the last ``[T + 1, 7]``.
-        reference: where the end-effector should be ``[T + 1, 7]``.
+        ee: the end-effector pose at each step ``[T, 7]`` (the composition's current pose).
         nominal: the nominal pose the composition used ``[T, 7]``.
         alpha, beta: the gate's adaptation parameters ``[T, 1]``.
-        gain: ``L`` per axis ``[6]`` (position, rotation vector).
+        gain: ``G`` per axis ``[6]`` (set-point change per unit of error: position, rotation vector).
         max_delta: the residual range per axis ``[6]`` (metres, radians).
         lead: ``d >= 0``; errors past the episode's end are read at its last pose.
         beta_min: steps with ``beta <= beta_min`` get weight 0 (the residual does not reach the env).
 
     Returns:
         ``(target [T, 6], weight [T])``; targets are clipped to ``[-1, 1]``.
+
+    Examples:
+        >>> T, pose = 2, torch.tensor([0.0, 0, 0.1, 1, 0, 0, 0])
+        >>> error = torch.tensor([[0.002, 0, 0, 0, 0, 0]]).expand(T + 1, 6)  # 2 mm short in x
+        >>> target, weight = directional_target(error, pose.expand(T, 7), pose.expand(T, 7),
+        ...     pose.expand(T, 7), torch.ones(T, 1), torch.ones(T, 1), torch.full((6,), 2.0),
+        ...     torch.tensor([0.01] * 3 + [0.1] * 3), lead=1)
+        >>> target[0].tolist(), weight.tolist()  # 2 x 2 mm of set-point in x: 0.4 of the 1 cm range
+        ([0.4000000059604645, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0])
     """
-    T = action.shape[0]
-    later = (torch.arange(T) + lead).clamp(max=ee.shape[0] - 1)  # [T]
-    c_d, r_d = ee[later], reference[later]  # [T, 7]
-    e_p = r_d[:, :3] - c_d[:, :3]  # [T, 3]
-    e_r = quat_difference(quat_normalize(r_d[:, 3:]), quat_normalize(c_d[:, 3:]))  # [T, 3], r_q ⊖ c_q
-    s_p = setpoint[:, :3] + gain[:3] * e_p  # [T, 3]
-    s_q = quat_multiply(axis_angle_to_quat(gain[3:] * e_r), quat_normalize(setpoint[:, 3:]))  # [T, 4]
-    c = ee[:T]  # [T, 7]
-    base_p = c[:, :3] + alpha * (nominal[:, :3] - c[:, :3])  # [T, 3]
-    base_q = quat_slerp(quat_normalize(c[:, 3:]), quat_normalize(nominal[:, 3:]), alpha)  # [T, 4]
+    T = setpoint.shape[0]
+    later = (torch.arange(T) + lead).clamp(max=error.shape[0] - 1)  # [T]
+    correction = gain * error[later]  # [T, 6]
+    s_p = setpoint[:, :3] + correction[:, :3]  # [T, 3]
+    s_q = quat_multiply(axis_angle_to_quat(correction[:, 3:]), quat_normalize(setpoint[:, 3:]))  # [T, 4]
+    base_p = ee[:, :3] + alpha * (nominal[:, :3] - ee[:, :3])  # [T, 3]
+    base_q = quat_slerp(quat_normalize(ee[:, 3:]), quat_normalize(nominal[:, 3:]), alpha)  # [T, 4]
     b = beta.clamp(min=beta_min)  # [T, 1]
     delta = torch.cat([(s_p - base_p) / b, quat_difference(s_q, base_q) / b], -1)  # [T, 6]
     weight = torch.where(beta.reshape(-1) > beta_min, beta.reshape(-1), torch.zeros(()))  # [T]
@@ -109,29 +126,45 @@ class DirectionalTargets:
     Args:
         cfg: the target's reference, lead, gains and memory.
         max_delta: the residual range per axis ``[6]``.
-        ee_goal: the end-effector's goal pose ``[7]`` (for ``reference="goal"``).
+        goal: the interest object's goal pose in T ``[7]`` (``reference="interest_goal"``).
+        ee_goal: the end-effector's goal pose ``[7]`` (``reference="ee_goal"``).
     """
 
-    def __init__(self, cfg: TargetConfig, max_delta: torch.Tensor, ee_goal: torch.Tensor):
-        self.cfg, self.max_delta, self.ee_goal = cfg, max_delta, ee_goal
-        self.gain = torch.tensor([cfg.gain_pos] * 3 + [cfg.gain_rot] * 3)
+    def __init__(self, cfg: TargetConfig, max_delta: torch.Tensor, goal: torch.Tensor, ee_goal: torch.Tensor):
+        self.cfg, self.max_delta, self.goal, self.ee_goal = cfg, max_delta, goal, ee_goal
+        self.gain = cfg.gain / torch.tensor(cfg.response)  # [6], G = L J_d^-1
         self.episodes: collections.deque[TensorDictBase] = collections.deque(maxlen=cfg.keep_episodes)
         self.open: TensorDictBase | None = None  # the steps of the episode still running
 
+    def episode_error(self, episode: TensorDictBase) -> torch.Tensor:
+        """The pose error to the configured reference ``[T + 1, 6]`` of one finished episode ``[T]``.
+
+        After an episode that ended in success the error is 0: the task asks for nothing more (the pose
+        there is only within the success tolerance, and pushing on towards the reference would overshoot).
+        """
+
+        def poses(key):  # [T + 1, 7]: before each step, and after the last
+            return torch.cat([episode[key], episode["next", key][-1:]])
+
+        if self.cfg.reference == "interest_goal":
+            interest = poses("interest_pose")
+            error = pose_error(self.goal.expand_as(interest), interest)
+        elif self.cfg.reference == "ee_goal":
+            ee = poses("ee_pose")
+            error = pose_error(self.ee_goal.expand_as(ee), ee)
+        else:
+            error = pose_error(poses("nominal_pose"), poses("ee_pose"))
+        if bool(episode["next", "terminated"][-1]):
+            error[-1] = 0.0
+        return error
+
     def episode_targets(self, episode: TensorDictBase) -> TensorDictBase:
         """``observation``, ``target`` and ``weight`` of the gated steps of one finished episode ``[T]``."""
-        ee = torch.cat([episode["ee_pose"], episode["next", "ee_pose"][-1:]])  # [T + 1, 7]
-        nominal = episode["nominal_pose"]  # [T, 7]
-        if self.cfg.reference == "goal":
-            reference = self.ee_goal.expand_as(ee)  # [T + 1, 7]
-        else:
-            reference = torch.cat([nominal, episode["next", "nominal_pose"][-1:]])  # [T + 1, 7]
         target, weight = directional_target(
-            episode["action"],
+            self.episode_error(episode),
             episode["next", "env_action"],
-            ee,
-            reference,
-            nominal,
+            episode["ee_pose"],
+            episode["nominal_pose"],
             episode["alpha"],
             episode["beta"],
             self.gain,
@@ -197,12 +230,14 @@ class DirectionalLearner:
         obs_dim: the width of the agent's ``observation``.
         action_spec: the residual action spec (``[-1, 1]^6``).
         max_delta: the residual range per axis ``[6]`` (metres, radians).
-        ee_goal: the end-effector's goal pose ``[7]``.
+        goal, ee_goal: the interest object's and the end-effector's goal poses ``[7]``.
     """
 
     init_random_frames = 0
 
-    def __init__(self, cfg: DirectionalConfig, obs_dim: int, action_spec: TensorSpec, max_delta, ee_goal):
+    def __init__(
+        self, cfg: DirectionalConfig, obs_dim: int, action_spec: TensorSpec, max_delta, goal, ee_goal
+    ):
         self.cfg = cfg
         act_dim = action_spec.shape[-1]
         self.actor = TensorDictModule(_TanhMLP(obs_dim, act_dim, cfg.hidden), ["observation"], ["action"])
@@ -210,7 +245,7 @@ class DirectionalLearner:
         self.policy = TensorDictSequential(self.actor, noise)
         self.eval_policy = self.actor
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.targets = DirectionalTargets(cfg.target, max_delta, ee_goal)
+        self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Store the targets of the episodes ``data [T]`` finishes, then regress once per finished episode."""

@@ -130,10 +130,10 @@ def make_training_env(cfg: TrainConfig, nominal: NominalModel, seed: int, *, vid
 
 
 def goal_frames(
-    base, grasp, position_scale: float, orientation_scale: float
+    base, grasp, position_scale: list[float], orientation_scale: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The interest object's goal in T, the end-effector's goal ``X_TI_goal X_IE`` and the pose scales
-    ``[3 x position_scale, 4 x orientation_scale]``, each ``[7]``.
+    ``[position_scale (x, y, z), 4 x orientation_scale]``, each ``[7]``.
 
     The paper's state is the 7-D end-effector pose in T (metres, unit quaternion); the corrections that
     decide an insertion are millimetres and degrees, input differences of 1e-3 that a freshly initialised
@@ -143,7 +143,7 @@ def goal_frames(
     identity = torch.tensor([0, 0, 0, 1, 0, 0, 0.0])
     goal = identity if goal is None else torch.as_tensor(goal, dtype=torch.float32)
     ee_goal = goal if grasp is None else pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
-    scale = torch.tensor([float(position_scale)] * 3 + [float(orientation_scale)] * 4)
+    scale = torch.tensor([float(v) for v in position_scale] + [float(orientation_scale)] * 4)
     return goal, ee_goal, scale
 
 

@@ -48,9 +48,11 @@ def make_learner(cfg: TrainConfig, env: EnvBase) -> Learner:
     res, base = cfg.residual, innermost_env(env)
     max_delta = torch.tensor([res.max_delta_pos] * 3 + [res.max_delta_rot] * 3)
     grasp = getattr(base, "grasp_pose", getattr(base, "grasp", None))
-    _, ee_goal, _ = goal_frames(base, grasp, res.obs_position_scale, res.obs_orientation_scale)
+    goal, ee_goal, _ = goal_frames(base, grasp, res.obs_position_scale, res.obs_orientation_scale)
     if cfg.agent.name == "directional":
-        return DirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, ee_goal)
+        return DirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal)
     if cfg.agent.name == "sac_directional":
-        return SACDirectionalLearner(cfg.agent, obs_dim, action_spec, cfg.total_frames, max_delta, ee_goal)
+        return SACDirectionalLearner(
+            cfg.agent, obs_dim, action_spec, cfg.total_frames, max_delta, goal, ee_goal
+        )
     raise ValueError(f"agent.name: no learner {cfg.agent.name!r}")

@@ -147,7 +147,6 @@ class SACLearner:
         self.replay = make_replay_buffer(cfg.batch_size, size)
         self.updates = 0
 
-
     def actor_loss_extra(self) -> torch.Tensor | None:
         """A term added to the actor's loss (none for the paper's SAC)."""
         return None
@@ -210,13 +209,13 @@ class SACDirectionalLearner(SACLearner):
         cfg: SAC's config plus ``weight`` (lambda) and the ``target``.
         obs_dim, action_spec, capacity: as :class:`SACLearner`.
         max_delta: the residual range per axis ``[6]``.
-        ee_goal: the end-effector's goal pose ``[7]``.
+        goal, ee_goal: the interest object's and the end-effector's goal poses ``[7]``.
     """
 
     def __init__(self, cfg: SACDirectionalConfig, obs_dim: int, action_spec: TensorSpec, capacity: int,
-                 max_delta: torch.Tensor, ee_goal: torch.Tensor):  # fmt: skip
+                 max_delta: torch.Tensor, goal: torch.Tensor, ee_goal: torch.Tensor):  # fmt: skip
         super().__init__(cfg, obs_dim, action_spec, capacity)
-        self.targets = DirectionalTargets(cfg.target, max_delta, ee_goal)
+        self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal)
 
     def actor_loss_extra(self) -> torch.Tensor | None:
         if len(self.targets) == 0 or self.cfg.weight == 0:
