@@ -64,3 +64,16 @@ def test_failure_modes_split_unsuccessful_episodes_by_the_final_height():
     ]
     assert failure_modes(episodes) == {"success": 1, "rim": 2, "stall": 1}
     assert failure_modes(episodes, cube_size=0.05) == {"success": 1, "rim": 0, "stall": 3}  # threshold 75 mm
+
+
+def test_step_response_of_the_toy_is_its_first_order_lag(capsys):
+    from torchrl_residual.diagnostics.step_response import main as step_main
+
+    # the toy closes half of its pose error per step: 1 - 0.5^k of a set-point step after k steps
+    out = step_main(["--lead", "3", "--t0", "4", "--starts", "1", "env=toy", "env.config.goal_tolerance=0"])
+    assert out["response"] == pytest.approx([0.875] * 6, abs=2e-3)
+    assert [row[0] for row in out["curve"][:5]] == pytest.approx([0.0, 0.5, 0.75, 0.875, 0.9375], abs=2e-3)
+    assert len(out["curve"]) == 16  # cut at the toy's 20-step episodes
+    with pytest.raises(SystemExit):
+        step_main(["--lead", "30", "--t0", "4", "--starts", "1", "env=toy"])
+    assert "--lead" in capsys.readouterr().err

@@ -1,0 +1,133 @@
+"""Step response of the residual env: how much of a set-point step the pose shows k policy steps later.
+
+The directional learner's gains are ``G = L / response`` with ``response`` the per-axis fraction of a
+set-point change seen ``lead`` steps later (``agent.target.response``). This tool measures it: from step
+``t0`` on, the residual holds ``±u`` on one axis (the always-on gate, so the set-point moves by
+``u * max_delta`` on that axis); the episode from the same seeded start with the zero residual is the
+reference (the env is deterministic), and
+
+.. math::
+    r_i(k) = \\frac{x_i(t_0 + k) - x^0_i(t_0 + k)}{u\\, \\Delta_{max,i}},
+
+averaged over the starts and both signs, for the position axes and the rotation-vector axes.
+
+    python -m torchrl_residual.diagnostics.step_response --lead 5 [--t0 15] [--starts 3] [overrides]
+
+prints one JSON line: ``response`` (the lead's row, what ``agent.target.response`` takes) and the curve.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from torchrl_residual.geometry import quat_difference
+
+__all__ = ["step_response", "main"]
+
+
+class _Step(nn.Module):
+    """The residual ``u e_axis`` from the episode's step ``t0`` on, 0 before (reads ``step_count``)."""
+
+    def __init__(self, axis: int | None, u: float, t0: int):
+        super().__init__()
+        self.axis, self.u, self.t0 = axis, u, t0
+
+    def forward(self, observation: torch.Tensor, step_count: torch.Tensor) -> torch.Tensor:
+        action = torch.zeros((*observation.shape[:-1], 6))
+        if self.axis is not None:
+            action[..., self.axis] = torch.where(step_count[..., 0] >= self.t0, self.u, 0.0)
+        return action
+
+
+def _pose_path(env, policy, seed: int, steps: int) -> torch.Tensor:
+    """The end-effector's position and rotation vector relative to its first orientation ``[T, 6]``."""
+    env.set_seed(seed)
+    rollout = env.rollout(steps, policy, break_when_any_done=False)
+    ee = rollout["next", "ee_pose"]  # [T, 7]
+    rotation = quat_difference(ee[:, 3:], ee[:1, 3:].expand_as(ee[:, 3:]))  # [T, 3]
+    return torch.cat([ee[:, :3], rotation], -1)
+
+
+def step_response(env, max_delta: torch.Tensor, seeds, t0: int = 15, u: float = 0.5, horizon: int = 25):
+    """The mean response ``[horizon, 6]`` of ``env`` (a residual env with the always-on gate): row ``k``
+    is the fraction of a set-point step on each axis that the pose shows ``k`` steps after it. The horizon
+    is cut where the episode ends."""
+    from torchrl_residual.training.evaluation import episode_limit
+
+    horizon = min(horizon, episode_limit(env) - t0)
+    if horizon < 2:
+        raise ValueError(f"t0: the step at {t0} leaves no steps before the episode's end")
+    steps = t0 + horizon
+    curves = []
+    for seed in seeds:
+        zero = TensorDictModule(_Step(None, 0.0, t0), ["observation", "step_count"], ["action"])
+        base = _pose_path(env, zero, seed, steps)  # [T, 6]
+        for sign in (1.0, -1.0):
+            curve = torch.zeros(horizon, 6)
+            for axis in range(6):
+                step = TensorDictModule(_Step(axis, sign * u, t0), ["observation", "step_count"], ["action"])
+                moved = _pose_path(env, step, seed, steps)
+                # the pose after step t0 + k - 1 is the k-th after the step: k = 0 is the step's own start
+                curve[1:, axis] = (moved - base)[t0 : t0 + horizon - 1, axis] / (sign * u * max_delta[axis])
+            curves.append(curve)
+    return torch.stack(curves).mean(0)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    import json
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lead", type=int, default=5, help="the row printed as 'response'")
+    parser.add_argument("--t0", type=int, default=15, help="the step the set-point steps at")
+    parser.add_argument("--starts", type=int, default=3, help="seeded starts 3000, 3001, ...")
+    parser.add_argument("--u", type=float, default=0.5, help="the step, in units of the residual range")
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides of conf/config.yaml")
+    args = parser.parse_args(argv)
+    if not 0 < args.u <= 1:
+        parser.error(f"--u: expected a step in (0, 1], got {args.u}")
+    if args.lead < 0 or args.t0 < 0 or args.starts < 1:
+        parser.error("--lead and --t0: expected >= 0; --starts: expected >= 1")
+    from hydra import compose, initialize_config_dir
+
+    from torchrl_residual.training.config import validate_config
+    from torchrl_residual.training.envs import fit_nominal, make_training_env
+
+    conf = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "conf"))
+    with initialize_config_dir(config_dir=conf, version_base="1.3"):
+        cfg = compose("config", overrides=["logger=none", "adaptation=always", *args.overrides])
+    try:
+        cfg = validate_config(cfg)
+    except ValueError as err:
+        parser.error(str(err))
+    torch.set_num_threads(cfg.num_threads)
+    env = make_training_env(cfg, fit_nominal(cfg), seed=3000)
+    max_delta = torch.tensor([cfg.residual.max_delta_pos] * 3 + [cfg.residual.max_delta_rot] * 3)
+    with torch.no_grad():
+        try:
+            curve = step_response(env, max_delta, range(3000, 3000 + args.starts), args.t0, args.u)
+        except ValueError as err:
+            parser.error(str(err))
+    if args.lead >= curve.shape[0]:
+        parser.error(
+            f"--lead: expected < {curve.shape[0]} (the steps after t0 in an episode), got {args.lead}"
+        )
+    out = {
+        "lead": args.lead,
+        "response": [round(v, 3) for v in curve[args.lead].tolist()],
+        "curve": [[round(v, 3) for v in row] for row in curve.tolist()],
+    }
+    print(json.dumps(out))
+    env.close(raise_if_closed=False)
+    return out
+
+
+if __name__ == "__main__":
+    from torchrl_residual.envs import headless_rendering
+
+    headless_rendering()  # before dm_control is imported
+    main()
