@@ -335,9 +335,11 @@ def test_observation_is_the_pose_relative_to_the_goal_in_scaled_units():
     expected = torch.cat([(pose[:, :3] - goal[:3]) / position_scale, (pose[:, 3:] - goal[3:]) / 0.02], -1)
     torch.testing.assert_close(td["observation"][:, :7], expected)
     torch.testing.assert_close(td["observation"][:, 7], td["phase"][:, 0])
-    for bad in ("[0.01,0.01]", "[0.01,0,0.01]", "0.01"):
+    for bad in ("[0.01,0.01]", "[0.01,0,0.01]"):
         with pytest.raises(ValueError, match=r"^residual\.obs_position_scale:"):
             validate_config(_cfg("env=toy", f"residual.obs_position_scale={bad}"))
+    with pytest.raises(ValueError, match=r"^residual\.obs_position_scale:"):  # one number for 3 axes
+        validate_config({"residual": {"obs_position_scale": 0.01}})
 
 
 if __name__ == "__main__":

@@ -8,12 +8,13 @@ agent:
   updates_per_episode: 200
   batch_size: 256
   noise: 0.1                # std of the exploration noise on the residual in [-1, 1]
+  average: 0.3              # the evaluated policy's weights move this far towards each refit
   target:
     reference: interest_goal  # interest_goal | ee_goal | ee_nominal: whose error, to what
     lead: 5                 # d: steps between a set-point change and the error it answers
     gain: 1.0               # L: G = L / response, a full Newton step through the measured response
     response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]  # pose change 5 steps after a set-point step, per axis
-    keep_episodes: 20
+    keep_episodes: 60
 
 # the lateral position in units of 2 mm: a few-mm lateral offset decides the insertion, and in cm it is an
 # input difference the policy does not resolve

@@ -13,7 +13,7 @@ agent:
     lead: 5
     gain: 1.0
     response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]
-    keep_episodes: 20
+    keep_episodes: 60
 
 residual:
   obs_position_scale: [0.002, 0.002, 0.01]

@@ -235,7 +235,7 @@ class TargetConfig:
     lead: int = bounded(5, ge=0)  # d: policy steps between a set-point change and the error it answers
     gain: float = bounded(1.0, gt=0.0)  # L: 1 is a full Newton step
     response: list[float] = field(default_factory=lambda: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17])
-    keep_episodes: int = bounded(20, ge=1)  # the targets of the last N episodes are regressed on
+    keep_episodes: int = bounded(60, ge=1)  # the targets of the last N episodes are regressed on
 
     def check(self) -> list[tuple[str, str]]:
         if len(self.response) != 6 or not all(r > 0 for r in self.response):
@@ -246,7 +246,9 @@ class TargetConfig:
 @dataclass
 class DirectionalConfig:
     """The directional residual learner: a feedback policy regressed onto the directional targets of the
-    last episodes, exploring with Gaussian noise on the residual."""
+    last episodes, exploring with Gaussian noise on the residual. The evaluated (deployed) policy is a
+    running average of the refit ones: after each episode its weights move by ``average`` towards them
+    (1: the refit policy itself)."""
 
     name: str = "directional"
     hidden: list[int] = _widths(128, 128)
@@ -254,6 +256,7 @@ class DirectionalConfig:
     updates_per_episode: int = bounded(200, ge=1)
     batch_size: int = bounded(256, ge=1)
     noise: float = bounded(0.1, ge=0.0)  # std of the exploration noise on the residual in [-1, 1]
+    average: float = bounded(0.3, gt=0.0, le=1.0)  # the evaluated policy's step towards the refit one
     target: TargetConfig = field(default_factory=TargetConfig)
 
 

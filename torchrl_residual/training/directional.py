@@ -27,6 +27,7 @@ actor loss.
 from __future__ import annotations
 
 import collections
+import copy
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -54,7 +55,7 @@ _EPISODE_KEYS = (
     "alpha",
     "beta",
     *_POSES,
-    *(("next", k) for k in (*_POSES, "env_action", "done", "terminated")),
+    *(("next", k) for k in (*_POSES, "env_action", "done")),
 )
 
 
@@ -99,8 +100,8 @@ def directional_target(
         >>> target, weight = directional_target(error, pose.expand(T, 7), pose.expand(T, 7),
         ...     pose.expand(T, 7), torch.ones(T, 1), torch.ones(T, 1), torch.full((6,), 2.0),
         ...     torch.tensor([0.01] * 3 + [0.1] * 3), lead=1)
-        >>> target[0].tolist(), weight.tolist()  # 2 x 2 mm of set-point in x: 0.4 of the 1 cm range
-        ([0.4000000059604645, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0])
+        >>> [round(v, 3) for v in target[0].tolist()], weight.tolist()  # 2 x 2 mm in x: 0.4 of the 1 cm
+        ([0.4, 0.0, 0.0, 0.0, 0.0, 0.0], [1.0, 1.0])
     """
     T = setpoint.shape[0]
     later = (torch.arange(T) + lead).clamp(max=error.shape[0] - 1)  # [T]
@@ -137,11 +138,7 @@ class DirectionalTargets:
         self.open: TensorDictBase | None = None  # the steps of the episode still running
 
     def episode_error(self, episode: TensorDictBase) -> torch.Tensor:
-        """The pose error to the configured reference ``[T + 1, 6]`` of one finished episode ``[T]``.
-
-        After an episode that ended in success the error is 0: the task asks for nothing more (the pose
-        there is only within the success tolerance, and pushing on towards the reference would overshoot).
-        """
+        """The pose error to the configured reference ``[T + 1, 6]`` of one finished episode ``[T]``."""
 
         def poses(key):  # [T + 1, 7]: before each step, and after the last
             return torch.cat([episode[key], episode["next", key][-1:]])
@@ -154,8 +151,6 @@ class DirectionalTargets:
             error = pose_error(self.ee_goal.expand_as(ee), ee)
         else:
             error = pose_error(poses("nominal_pose"), poses("ee_pose"))
-        if bool(episode["next", "terminated"][-1]):
-            error[-1] = 0.0
         return error
 
     def episode_targets(self, episode: TensorDictBase) -> TensorDictBase:
@@ -221,7 +216,8 @@ class DirectionalLearner:
     """A feedback residual ``pi(observation)`` regressed onto the directional targets of the last episodes.
 
     After each finished episode, ``cfg.updates_per_episode`` Adam steps on batches of the stored targets
-    minimise ``mean(weight * ||pi(s) - a*||^2)``. The collector's policy adds Gaussian noise of std
+    minimise ``mean(weight * ||pi(s) - a*||^2)``, and the evaluated policy's weights move by
+    ``cfg.average`` towards ``pi``'s (a Polyak average over refits: one refit moves ``pi`` a lot). The collector's policy adds Gaussian noise of std
     ``cfg.noise`` (TorchRL's :class:`~torchrl.modules.AdditiveGaussianModule`, clipped to the residual box);
     the evaluation runs ``pi`` itself.
 
@@ -243,7 +239,7 @@ class DirectionalLearner:
         self.actor = TensorDictModule(_TanhMLP(obs_dim, act_dim, cfg.hidden), ["observation"], ["action"])
         noise = AdditiveGaussianModule(action_spec, sigma_init=cfg.noise, sigma_end=cfg.noise, safe=True)
         self.policy = TensorDictSequential(self.actor, noise)
-        self.eval_policy = self.actor
+        self.eval_policy = copy.deepcopy(self.actor) if cfg.average < 1.0 else self.actor
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
         self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal)
 
@@ -259,17 +255,23 @@ class DirectionalLearner:
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
+        if self.eval_policy is not self.actor:
+            with torch.no_grad():
+                for averaged, live in zip(self.eval_policy.parameters(), self.actor.parameters()):
+                    averaged.lerp_(live, 1.0 - (1.0 - self.cfg.average) ** finished)
         return {"loss_directional": loss.item(), "stored_targets": float(len(self.targets))}
 
     def state_dict(self, keep_replay: bool = True) -> dict:
         return {
             "actor": self.actor.state_dict(),
+            "eval_policy": self.eval_policy.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "targets": self.targets.state_dict() if keep_replay else None,
         }
 
     def load_state_dict(self, state: dict) -> None:
         self.actor.load_state_dict(state["actor"])
+        self.eval_policy.load_state_dict(state["eval_policy"])
         self.optimizer.load_state_dict(state["optimizer"])
         if state.get("targets") is not None:
             self.targets.load_state_dict(state["targets"])
