@@ -7,8 +7,8 @@ runs it) the median wall time of a policy step (law + MuJoCo step in dm_control'
 ratio (the target: at most 1.5 for the default backend and loop), the per-tick cost of the Python law
 alone, the task's reward on NumPy and on torch, and, when the TorchRL env builds, the median of one full
 ``env.step`` per loop. Loops and bare steps are timed interleaved, rep by rep, from the same states (the
-machine is shared and noisy). The backends are timed in free space (the arm above the board); the default backend also with the red shape pressed into the
-pocket (contacts make ``mj_step`` dearer). One torch thread.
+machine is shared and noisy). The backends are timed in free space (the arm above the board); the default
+backend also with the red shape pressed into the pocket (contacts make ``mj_step`` dearer). One torch thread.
 
     .venv/bin/python benchmarks/env_step.py [--reps 100] [--no-env]
 """

@@ -217,9 +217,10 @@ class DirectionalLearner:
 
     After each finished episode, ``cfg.updates_per_episode`` Adam steps on batches of the stored targets
     minimise ``mean(weight * ||pi(s) - a*||^2)``, and the evaluated policy's weights move by
-    ``cfg.average`` towards ``pi``'s (a Polyak average over refits: one refit moves ``pi`` a lot). The collector's policy adds Gaussian noise of std
-    ``cfg.noise`` (TorchRL's :class:`~torchrl.modules.AdditiveGaussianModule`, clipped to the residual box);
-    the evaluation runs ``pi`` itself.
+    ``cfg.average`` towards ``pi``'s (a Polyak average over refits: one refit moves ``pi`` a lot). The
+    collector's policy is ``pi`` plus Gaussian noise of std ``cfg.noise`` (TorchRL's
+    :class:`~torchrl.modules.AdditiveGaussianModule`, clipped to the residual box); the evaluation runs the
+    averaged policy.
 
     Args:
         cfg: the learner's config.
