@@ -218,9 +218,8 @@ class DirectionalLearner:
     After each finished episode, ``cfg.updates_per_episode`` Adam steps on batches of the stored targets
     minimise ``mean(weight * ||pi(s) - a*||^2)``, and the evaluated policy's weights move by
     ``cfg.average`` towards ``pi``'s (a Polyak average over refits: one refit moves ``pi`` a lot). The
-    collector's policy is ``pi`` plus Gaussian noise of std ``cfg.noise`` (TorchRL's
-    :class:`~torchrl.modules.AdditiveGaussianModule`, clipped to the residual box); the evaluation runs the
-    averaged policy.
+    averaged policy acts: the collector runs it plus Gaussian noise of std ``cfg.noise`` (TorchRL's
+    :class:`~torchrl.modules.AdditiveGaussianModule`, clipped to the residual box), the evaluation without.
 
     Args:
         cfg: the learner's config.
@@ -239,8 +238,8 @@ class DirectionalLearner:
         act_dim = action_spec.shape[-1]
         self.actor = TensorDictModule(_TanhMLP(obs_dim, act_dim, cfg.hidden), ["observation"], ["action"])
         noise = AdditiveGaussianModule(action_spec, sigma_init=cfg.noise, sigma_end=cfg.noise, safe=True)
-        self.policy = TensorDictSequential(self.actor, noise)
-        self.eval_policy = copy.deepcopy(self.actor) if cfg.average < 1.0 else self.actor
+        self.eval_policy = copy.deepcopy(self.actor) if cfg.average < 1.0 else self.actor  # the average
+        self.policy = TensorDictSequential(self.eval_policy, noise)  # the average explores, pi is refit
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
         self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal)
 
