@@ -179,9 +179,8 @@ def test_sac_actor_term_pulls_the_mean_towards_the_targets():
     learner = SACDirectionalLearner(cfg, 3, spec, 1000, MAX_DELTA, goal, goal)
     obs = torch.randn(64, 3)
     target = torch.full((64, 6), 0.5)
-    learner.targets.episodes.append(
-        TensorDict(observation=obs, target=target, weight=torch.ones(64), batch_size=[64])
-    )
+    episode = TensorDict(observation=obs, target=target, weight=torch.ones(64), batch_size=[64])
+    learner.targets.load_state_dict({"episodes": [episode]})
     replay = TensorDict(
         {
             "observation": obs,

@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> dict:
     from hydra import compose, initialize_config_dir
 
     from torchrl_residual.training.config import validate_config
-    from torchrl_residual.training.envs import fit_nominal, make_training_env
+    from torchrl_residual.training.envs import fit_nominal, make_training_env, residual_range
 
     conf = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "conf"))
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
@@ -106,7 +106,7 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(str(err))
     torch.set_num_threads(cfg.num_threads)
     env = make_training_env(cfg, fit_nominal(cfg), seed=3000)
-    max_delta = torch.tensor([cfg.residual.max_delta_pos] * 3 + [cfg.residual.max_delta_rot] * 3)
+    max_delta = residual_range(cfg.residual)
     with torch.no_grad():
         try:
             curve = step_response(env, max_delta, range(3000, 3000 + args.starts), args.t0, args.u)

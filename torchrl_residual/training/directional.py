@@ -136,6 +136,7 @@ class DirectionalTargets:
         self.gain = cfg.gain / torch.tensor(cfg.response)  # [6], G = L J_d^-1
         self.episodes: collections.deque[TensorDictBase] = collections.deque(maxlen=cfg.keep_episodes)
         self.open: TensorDictBase | None = None  # the steps of the episode still running
+        self.stored: TensorDictBase | None = None  # the episodes' targets in one batch, for sampling
 
     def episode_error(self, episode: TensorDictBase) -> torch.Tensor:
         """The pose error to the configured reference ``[T + 1, 6]`` of one finished episode ``[T]``."""
@@ -182,15 +183,16 @@ class DirectionalTargets:
             self.episodes.append(self.episode_targets(steps[start : end + 1]))
             start = end + 1
         self.open = steps[start:] if start < steps.shape[0] else None
+        if ends:
+            self.stored = torch.cat(list(self.episodes))
         return len(ends)
 
     def sample(self, batch_size: int) -> TensorDictBase:
         """A uniform batch of stored targets (from torch's global generator)."""
-        stored = torch.cat(list(self.episodes))
-        return stored[torch.randint(0, stored.shape[0], (batch_size,))]
+        return self.stored[torch.randint(0, self.stored.shape[0], (batch_size,))]
 
     def __len__(self) -> int:
-        return sum(e.shape[0] for e in self.episodes)
+        return 0 if self.stored is None else self.stored.shape[0]
 
     def state_dict(self) -> dict:
         return {"episodes": list(self.episodes)}
@@ -198,6 +200,7 @@ class DirectionalTargets:
     def load_state_dict(self, state: dict) -> None:
         self.episodes = collections.deque(state["episodes"], maxlen=self.cfg.keep_episodes)
         self.open = None
+        self.stored = torch.cat(list(self.episodes)) if self.episodes else None
 
 
 class _TanhMLP(nn.Module):

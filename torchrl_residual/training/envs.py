@@ -26,7 +26,15 @@ from torchrl_residual.geometry import pose_compose
 
 from .config import TrainConfig
 
-__all__ = ["NominalModel", "fit_nominal", "make_training_env", "innermost_env", "goal_frames"]
+__all__ = [
+    "NominalModel",
+    "fit_nominal",
+    "make_training_env",
+    "innermost_env",
+    "grasp_pose",
+    "goal_frames",
+    "residual_range",
+]
 
 
 @dataclass
@@ -102,13 +110,10 @@ def make_training_env(cfg: TrainConfig, nominal: NominalModel, seed: int, *, vid
 
     res = cfg.residual
     base = _base_env(cfg, seed, from_pixels=video)
-    grasp = getattr(base, "grasp_pose", None)
-    if grasp is None:
-        grasp = getattr(base, "grasp", None)
     prompnominal = ProMPNominal(
         nominal.promp,
         nominal.orientation,
-        grasp=None if grasp is None else torch.as_tensor(grasp, dtype=torch.float32),
+        grasp=grasp_pose(base),
         nominal_steps=res.nominal_steps,
         cond_std=res.cond_std,
     )
@@ -120,7 +125,7 @@ def make_training_env(cfg: TrainConfig, nominal: NominalModel, seed: int, *, vid
         policy_obs_keys=("ee_pose",),
         include_phase=res.include_phase,
     )
-    _, ee_goal, pose_scale = goal_frames(base, grasp, res.obs_position_scale, res.obs_orientation_scale)
+    _, ee_goal, pose_scale = goal_frames(base, res.obs_position_scale, res.obs_orientation_scale)
     loc, scale = ee_goal, pose_scale
     if res.include_phase:  # the phase is seen as it is
         loc, scale = torch.cat([loc, torch.zeros(1)]), torch.cat([scale, torch.ones(1)])
@@ -129,8 +134,21 @@ def make_training_env(cfg: TrainConfig, nominal: NominalModel, seed: int, *, vid
     return env
 
 
+def grasp_pose(base) -> torch.Tensor | None:
+    """The grasp ``X_IE`` ``[7]`` the base env's nominal uses (Ubongo: ``grasp_pose``; toy: ``grasp``)."""
+    grasp = getattr(base, "grasp_pose", None)
+    if grasp is None:
+        grasp = getattr(base, "grasp", None)
+    return None if grasp is None else torch.as_tensor(grasp, dtype=torch.float32)
+
+
+def residual_range(res) -> torch.Tensor:
+    """The residual's range per axis ``[6]``: ``max_delta_pos`` x 3, then ``max_delta_rot`` x 3."""
+    return torch.tensor([res.max_delta_pos] * 3 + [res.max_delta_rot] * 3)
+
+
 def goal_frames(
-    base, grasp, position_scale: list[float], orientation_scale: float
+    base, position_scale: list[float], orientation_scale: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The interest object's goal in T, the end-effector's goal ``X_TI_goal X_IE`` and the pose scales
     ``[position_scale (x, y, z), 4 x orientation_scale]``, each ``[7]``.
@@ -142,7 +160,8 @@ def goal_frames(
     goal = getattr(base, "goal_pose", None)
     identity = torch.tensor([0, 0, 0, 1, 0, 0, 0.0])
     goal = identity if goal is None else torch.as_tensor(goal, dtype=torch.float32)
-    ee_goal = goal if grasp is None else pose_compose(goal, torch.as_tensor(grasp, dtype=torch.float32))
+    grasp = grasp_pose(base)
+    ee_goal = goal if grasp is None else pose_compose(goal, grasp)
     scale = torch.tensor([float(v) for v in position_scale] + [float(orientation_scale)] * 4)
     return goal, ee_goal, scale
 

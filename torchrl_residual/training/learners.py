@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from typing import Protocol
 
-import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import EnvBase
@@ -38,17 +37,15 @@ class Learner(Protocol):
 def make_learner(cfg: TrainConfig, env: EnvBase) -> Learner:
     """The learner of ``cfg.agent`` for the residual training env ``env``."""
     from .directional import DirectionalLearner
-    from .envs import goal_frames, innermost_env
+    from .envs import goal_frames, innermost_env, residual_range
     from .sac import SACDirectionalLearner, SACLearner
 
     obs_dim = env.observation_spec["observation"].shape[-1]
     action_spec = env.full_action_spec_unbatched["action"]
     if cfg.agent.name == "sac":
         return SACLearner(cfg.agent, obs_dim, action_spec, capacity=cfg.total_frames)
-    res, base = cfg.residual, innermost_env(env)
-    max_delta = torch.tensor([res.max_delta_pos] * 3 + [res.max_delta_rot] * 3)
-    grasp = getattr(base, "grasp_pose", getattr(base, "grasp", None))
-    goal, ee_goal, _ = goal_frames(base, grasp, res.obs_position_scale, res.obs_orientation_scale)
+    res, max_delta = cfg.residual, residual_range(cfg.residual)
+    goal, ee_goal, _ = goal_frames(innermost_env(env), res.obs_position_scale, res.obs_orientation_scale)
     if cfg.agent.name == "directional":
         return DirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal)
     if cfg.agent.name == "sac_directional":
