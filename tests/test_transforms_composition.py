@@ -324,6 +324,28 @@ def test_unbatched_rows_match_the_batched_composition():
     for i in range(N):
         row = _compose(unchecked, CURRENT[i], NOMINAL[i], RESIDUAL[i], alpha[i], beta[i])
         torch.testing.assert_close(row, batched[i], atol=1e-6, rtol=0)
+    # in float64 the rows keep the dtype and match to float64 rounding
+    doubled = [x.double() for x in (CURRENT, NOMINAL, RESIDUAL, alpha, beta)]
+    batched64 = _compose(comp, *doubled)
+    for i in range(N):
+        row = _compose(comp, *(x[i] for x in doubled))
+        assert row.dtype == torch.float64
+        torch.testing.assert_close(row, batched64[i], atol=1e-12, rtol=0)
+
+
+def test_unbatched_rows_are_clipped_to_the_env_bounds_like_the_batched_env():
+    """The unbatched composition clips the position to the env's bounds, as the batched one does."""
+    gen = torch.Generator().manual_seed(1)
+    single = TransformedEnv(PoseLagEnv(), PoseComposition(0.02, 0.1))
+    batched = TransformedEnv(PoseLagEnv(batch_size=(N,)), PoseComposition(0.02, 0.1))
+    low = single.base_env.full_action_spec["action"].space.low[:3]
+    far = CURRENT.clone()
+    far[:, :3] = low - 0.05 * torch.rand(N, 3, generator=gen)  # below the bounds: the clip acts
+    rows = _compose(batched.transform, far, NOMINAL, RESIDUAL, ONE, ONE)
+    assert torch.equal(rows[:, :3].amin(0) >= low, torch.ones(3, dtype=torch.bool))
+    for i in range(N):
+        row = _compose(single.transform, far[i], NOMINAL[i], RESIDUAL[i], ONE[i], ONE[i])
+        torch.testing.assert_close(row, rows[i], atol=1e-6, rtol=0)
 
 
 def test_composition_in_float64_and_a_float64_residual():

@@ -9,6 +9,7 @@ action is recorded under ``record_key`` (``"env_action"``) for logging.
 
 from __future__ import annotations
 
+import array
 import math
 from collections.abc import Sequence
 
@@ -19,6 +20,8 @@ from ..geometry import quat_exp, quat_multiply, quat_slerp
 from ._base import InverseComposition, as_like, check_spec_key, require_key
 
 __all__ = ["PoseComposition", "ResidualAction"]
+
+_BUFFER_CODES = {torch.float32: "f", torch.float64: "d"}
 
 UNIT_TOLERANCE = 1e-3
 """A quaternion counts as unit when its norm lies in ``[1 - UNIT_TOLERANCE, 1 + UNIT_TOLERANCE]``."""
@@ -31,6 +34,52 @@ def _limits(value: float | Sequence[float], name: str) -> torch.Tensor:
     if limit.shape != (3,) or not bool((limit > 0).all()) or not bool(torch.isfinite(limit).all()):
         raise ValueError(f"{name}: expected a positive number or 3 positive numbers, got {value!r}")
     return limit
+
+
+def _split(pose: list[float]) -> tuple[list[float], list[float]]:
+    return pose[:3], pose[3:]
+
+
+def _as_tensor(values: list[float], like: torch.Tensor) -> torch.Tensor:
+    """``values`` as a 1-D tensor in ``like``'s dtype and device (through a buffer: a third of the time of
+    ``torch.tensor(values)`` for a few floats)."""
+    if like.dtype not in _BUFFER_CODES:
+        return torch.tensor(values, dtype=like.dtype, device=like.device)
+    tensor = torch.frombuffer(array.array(_BUFFER_CODES[like.dtype], values), dtype=like.dtype)
+    return tensor if like.device.type == "cpu" else tensor.to(like.device)
+
+
+def _lerp(start: float, end: float, weight: float) -> float:
+    """``torch.lerp`` on floats: exact at ``weight`` 0 and 1."""
+    return start + weight * (end - start) if weight < 0.5 else end - (end - start) * (1.0 - weight)
+
+
+def _hamilton(a: list[float], b: list[float]) -> list[float]:
+    """The Hamilton product ``a ∘ b`` of (w, x, y, z) quaternions as floats (``geometry.quat_multiply``)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return [
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ]
+
+
+def _slerp(q1: list[float], q2: list[float], t: float) -> list[float]:
+    """``geometry.quat_slerp`` on floats, for ``0 < t < 1``."""
+    dot = sum(x * y for x, y in zip(q1, q2))
+    if dot < 0.0:
+        q2, dot = [-x for x in q2], -dot
+    theta = math.acos(min(dot, 1.0))
+    sin_theta = math.sin(theta)
+    if sin_theta < 1e-6:
+        w1, w2 = 1.0 - t, t
+    else:
+        w1, w2 = math.sin((1.0 - t) * theta) / sin_theta, math.sin(t * theta) / sin_theta
+    q = [w1 * x + w2 * y for x, y in zip(q1, q2)]
+    norm = math.sqrt(sum(x * x for x in q))
+    return [x / norm for x in q]
 
 
 def gated_slerp(c_q: torch.Tensor, n_q: torch.Tensor, alpha: torch.Tensor) -> torch.Tensor:
@@ -151,6 +200,9 @@ class PoseComposition(InverseComposition):
         c = require_key(tensordict, self.current_pose_key, "PoseComposition", 7)  # [*B, 7]
         n = as_like(require_key(tensordict, self.nominal_key, "PoseComposition", 7), c)  # [*B, 7]
         alpha, beta = self._gate(tensordict, c)  # [*B, 1] each
+        if c.ndim == 1 and not (residual.requires_grad or c.requires_grad or n.requires_grad):
+            # an unbatched env: one pose, composed on the host (the tensor path keeps autograd)
+            return self._compose_one(c, n, alpha, beta, residual)
         alpha_all, beta_all = self._read_step(c, n, alpha, beta)
         # the interpolant [c_p + alpha (n_p - c_p), slerp(c_q, n_q, alpha)]: an end point itself where every
         # row has alpha = 0 (the current pose) or alpha = 1 (the nominal)
@@ -170,23 +222,48 @@ class PoseComposition(InverseComposition):
         q_des = quat_multiply(quat_exp(delta[..., 3:]), interp[..., 3:])  # [*B, 4]
         return as_like(self._clip(torch.cat([p_des, q_des], -1)), residual)  # [*B, 7]
 
+    def _compose_one(self, c, n, alpha, beta, residual) -> torch.Tensor:
+        """:meth:`compose` for one pose ``[7]``: the same formulas on its 22 numbers as Python floats.
+
+        An unbatched env steps one pose at a time, where each of the batched path's tensor operations costs
+        more than its arithmetic; ``benchmarks/transforms.py`` (``panda_batch_1``) measures the difference.
+        The result equals the batched composition of the same row to float32 rounding, and the exact cases
+        (beta = 0 with alpha in {0, 1}) stay exact.
+        """
+        (c_p, c_q), (n_p, n_q) = _split(c.tolist()), _split(n.tolist())
+        a, b = alpha.item(), beta.item()
+        if self.check_quaternions:
+            for key, q in ((self.current_pose_key, c_q), (self.nominal_key, n_q)):
+                norm = math.sqrt(sum(x * x for x in q))
+                if not abs(norm - 1.0) <= UNIT_TOLERANCE:  # NaN fails
+                    raise ValueError(
+                        f"PoseComposition: {key!r} has a non-unit quaternion (norm {norm}, "
+                        f"tolerance {UNIT_TOLERANCE}); normalise it where it is written"
+                    )
+        # the interpolant: lerp of the positions, slerp of the orientations with alpha clamped to [0, 1]
+        p = [_lerp(x, y, a) for x, y in zip(c_p, n_p)]
+        q = c_q if a <= 0.0 else n_q if a >= 1.0 else _slerp(c_q, n_q, a)
+        if b != 0.0:  # p_des = p + beta dp, q_des = exp(beta dnu) ∘ q
+            limits = self.max_delta_half.tolist()  # [dp_max, dnu_max / 2]
+            delta = [b * min(max(r, -1.0), 1.0) * m for r, m in zip(residual.tolist(), limits)]
+            p = [x + d for x, d in zip(p, delta[:3])]
+            h = delta[3:]  # beta dnu / 2
+            angle = math.sqrt(sum(x * x for x in h))
+            scale = math.sin(angle) / angle if angle > 0.0 else 1.0
+            q = _hamilton([math.cos(angle), *(scale * x for x in h)], q)
+        return self._clip(_as_tensor([*p, *q], residual))  # [7]
+
     def _read_step(self, current, nominal, alpha, beta) -> tuple[float | None, float | None]:
         """Check the quaternions and read the gate's kind, in one host read for the whole batch.
 
         Returns ``(alpha_all, beta_all)``: the value every row shares, ``None`` where rows differ.
         With ``check_quaternions``, raises if a current or nominal quaternion is not unit norm (NaN fails).
         """
-        if current.ndim == 1:  # an unbatched env: its numbers, read as they are (no reduction to run)
-            low = [alpha.item(), beta.item()]
-            if self.check_quaternions:
-                low += [math.sqrt(sum(x * x for x in q.tolist()[3:])) for q in (current, nominal)]
-            high = low
-        else:  # the range over the batch of alpha, beta (and |c_q|, |n_q|)
-            rows = [torch.cat([alpha, beta], -1).reshape(-1, 2).T]  # [2, prod B]
-            if self.check_quaternions:
-                quats = torch.stack([current[..., 3:], nominal[..., 3:]])  # [2, *B, 4]
-                rows.append(torch.linalg.vector_norm(quats, dim=-1).reshape(2, -1))  # [2, prod B]
-            low, high = torch.stack(torch.aminmax(torch.cat(rows), dim=-1)).tolist()  # NaN propagates
+        rows = [torch.cat([alpha, beta], -1).reshape(-1, 2).T]  # [2, prod B]
+        if self.check_quaternions:  # and the range of |c_q|, |n_q|
+            quats = torch.stack([current[..., 3:], nominal[..., 3:]])  # [2, *B, 4]
+            rows.append(torch.linalg.vector_norm(quats, dim=-1).reshape(2, -1))  # [2, prod B]
+        low, high = torch.stack(torch.aminmax(torch.cat(rows), dim=-1)).tolist()  # NaN propagates
         for i, key in enumerate((self.current_pose_key, self.nominal_key), start=2):
             if self.check_quaternions and not (
                 low[i] >= 1.0 - UNIT_TOLERANCE and high[i] <= 1.0 + UNIT_TOLERANCE
