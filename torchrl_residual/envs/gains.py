@@ -18,7 +18,7 @@ import torch
 
 from torchrl_residual import geometry
 
-__all__ = ["ImpedanceGains", "UnmodelledEffects"]
+__all__ = ["GAIN_PRESETS", "ImpedanceGains", "UnmodelledEffects"]
 
 
 def _vec3(value, name: str) -> tuple[float, float, float]:
@@ -31,6 +31,11 @@ def _vec3(value, name: str) -> tuple[float, float, float]:
     if not np.all(np.isfinite(arr)) or np.any(arr < 0):
         raise ValueError(f"{name}: must be finite and non-negative, got {arr.tolist()}")
     return tuple(float(v) for v in arr)
+
+
+#: The gain presets by name (``--gains`` of the command-line tools, ``env.config.gains``) and the
+#: ``ImpedanceGains`` constructor each names.
+GAIN_PRESETS = {"low": "low", "default": "low", "high": "high", "stiff": "high"}
 
 
 @dataclass(frozen=True)
@@ -125,11 +130,10 @@ class ImpedanceGains:
 
     @classmethod
     def preset(cls, name: str, **overrides) -> ImpedanceGains:
-        """``"low"`` (default gains) or ``"high"`` (stiff), e.g. from a Hydra config string."""
-        presets = {"low": cls.low, "default": cls.low, "high": cls.high, "stiff": cls.high}
-        if name not in presets:
-            raise ValueError(f"gains preset: unknown name {name!r}, expected one of {sorted(presets)}")
-        return presets[name](**overrides)
+        """One of :data:`GAIN_PRESETS`: ``"low"``/``"default"`` (default gains), ``"high"``/``"stiff"``."""
+        if name not in GAIN_PRESETS:
+            raise ValueError(f"gains preset: unknown name {name!r}, expected one of {list(GAIN_PRESETS)}")
+        return getattr(cls, GAIN_PRESETS[name])(**overrides)
 
     def stiffness(self) -> np.ndarray:
         """``[K_p; K_q]`` as a ``[6]`` float64 array."""

@@ -23,7 +23,9 @@ from pathlib import Path
 import torch
 
 from torchrl_residual import geometry as geo
+from torchrl_residual.argtypes import at_least, json_object
 from torchrl_residual.envs import headless_rendering
+from torchrl_residual.envs.gains import GAIN_PRESETS
 
 __all__ = ["NominalPlanner", "run_nominal_check", "main"]
 
@@ -166,24 +168,25 @@ def run_nominal_check(
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--gains", default="low", help="impedance gains preset (low | high)")
+    parser.add_argument("--episodes", type=at_least(1), default=50)
+    parser.add_argument("--gains", default="low", choices=list(GAIN_PRESETS), help="impedance gains preset")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
-        "--nominal-steps", type=int, default=80, help="policy steps until the nominal's phase is 1"
+        "--nominal-steps", type=at_least(2), default=80, help="policy steps until the nominal's phase is 1"
     )
     parser.add_argument(
         "--demos", default=None, help="demonstrations (.npz or directory of .csv); default shipped"
     )
-    parser.add_argument("--num-basis", type=int, default=10)
+    parser.add_argument("--num-basis", type=at_least(1), default=10)
     parser.add_argument(
-        "--config", default=None, help='JSON env-config overrides, e.g. \'{"scene": {"friction": 0.7}}\''
+        "--config",
+        type=json_object,
+        default={},
+        help='JSON env-config overrides, e.g. \'{"scene": {"friction": 0.7}}\'',
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
-    overrides = json.loads(args.config) if args.config else {}
-    if not isinstance(overrides, dict):
-        raise ValueError(f"--config: expected a JSON object, got {args.config!r}")
+    overrides = args.config
     summary = run_nominal_check(
         args.episodes, args.gains, args.seed, args.nominal_steps, args.demos, args.num_basis, **overrides
     )

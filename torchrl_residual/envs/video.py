@@ -17,7 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from torchrl_residual.argtypes import at_least
 from torchrl_residual.envs import headless_rendering
+from torchrl_residual.envs.gains import GAIN_PRESETS
 
 __all__ = ["record_episode", "save_strip", "main"]
 
@@ -88,11 +90,11 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--out", required=True, help="output MP4 path")
     parser.add_argument("--strip", default=None, help="optional PNG path for a 5-frame snapshot strip")
     parser.add_argument("--policy", default="nominal", choices=["nominal", "zero"])
-    parser.add_argument("--gains", default="low", help="impedance gains preset (low | high)")
+    parser.add_argument("--gains", default="low", choices=list(GAIN_PRESETS), help="impedance gains preset")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--height", type=int, default=480)
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--nominal-steps", type=int, default=80)
+    parser.add_argument("--height", type=at_least(16), default=480)
+    parser.add_argument("--width", type=at_least(16), default=640)
+    parser.add_argument("--nominal-steps", type=at_least(2), default=80)
     parser.add_argument("--demos", default=None, help="demonstrations for the nominal (default: shipped set)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
