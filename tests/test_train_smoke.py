@@ -175,7 +175,11 @@ def test_train_py_ubongo_tiny_budget(tmp_path, adaptation):
 def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
     from torchrl_residual.diagnostics.scripted import main
 
-    summary = train(_toy("always", "total_frames=600", "checkpoint.every_frames=300"), tmp_path)
+    # a key added with "+" (as the robustness variants add env.config.effects): the run's own config holds it
+    summary = train(
+        _toy("always", "total_frames=600", "checkpoint.every_frames=300", "+env.config.bias=[0.004,0,0]"),
+        tmp_path,
+    )
     # the default run logs to W&B: its logger keys must not break the re-evaluation (which logs nothing)
     on_disk = json.loads((tmp_path / "summary.json").read_text())
     on_disk["config"]["logger"] = {"backend": "wandb", "mode": "offline", "project": "torchrl-residual"}

@@ -166,6 +166,7 @@ def setup(args: argparse.Namespace, parser: argparse.ArgumentParser):
     with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):
         cfg = compose("config", overrides=["logger=none", *groups, *([] if run else args.overrides)])
     if run is not None:  # today's defaults, the run's own config, then the overrides (dotted keys)
+        OmegaConf.set_struct(cfg, False)  # the run may hold keys it added with "+" overrides
         cfg = OmegaConf.merge(cfg, OmegaConf.create(run), OmegaConf.from_dotlist(args.overrides))
     try:
         cfg = validate_config(cfg)
