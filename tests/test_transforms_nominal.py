@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import functools
 import warnings
 
@@ -126,13 +127,24 @@ def test_start_distribution_and_warning_once():
     expected = (r @ torch.linalg.inv(cov0) * r).sum(-1).sqrt().float().unsqueeze(-1)
     torch.testing.assert_close(nominal.start_distance(mean0 + r.float()), expected, rtol=1e-4, atol=1e-4)
     far = PoseLagEnv(batch_size=(2,), start_low=(0.4, 0.4, 0.4), start_high=(0.41, 0.41, 0.41))
+    promp = copy.deepcopy(PROMP)  # a ProMP that has not warned yet in this process
+    nominal = ProMPNominal(promp, ORIENTATION, nominal_steps=STEPS)
     env = make_residual_env(far, nominal, VarianceGate(0.01), PoseComposition(0.01, 0.1))
-    with pytest.warns(UserWarning, match="outside the demonstrations"):
+    with pytest.warns(UserWarning, match="outside the demonstrations") as record:
         td = env.reset()
+    assert record[0].filename == __file__  # attributed to the caller, not to TorchRL
     assert not td["start_in_distribution"].any() and (td["start_mahalanobis"] ** 2 > 11.34).all()
+    # once per ProMP: again, and from a second env on the same ProMP (a run's eval env), nothing
+    other = make_residual_env(
+        PoseLagEnv(batch_size=(2,), start_low=(0.4, 0.4, 0.4), start_high=(0.41, 0.41, 0.41)),
+        ProMPNominal(promp, ORIENTATION, nominal_steps=STEPS),
+        VarianceGate(0.01),
+        PoseComposition(0.01, 0.1),
+    )
     with warnings.catch_warnings():
-        warnings.simplefilter("error")  # once per instance
+        warnings.simplefilter("error")
         env.reset()
+        other.reset()
     near = PoseLagEnv(batch_size=(2,), start_low=tuple(mean0.tolist()), start_high=tuple(mean0.tolist()))
     env = make_residual_env(
         near,

@@ -22,7 +22,7 @@ from torchrl_residual.transforms import (
 )
 
 envs = pytest.importorskip("torchrl_residual.envs")
-# the synthetic ProMP's start region is not the Panda scene's: ProMPNominal warns (once per instance)
+# the synthetic ProMP's start region is not the Panda scene's: ProMPNominal warns (once per ProMP)
 pytestmark = pytest.mark.filterwarnings("ignore:ProMPNominal. a start position lies outside")
 
 PROMP, ORIENTATION = synthetic_promp()

@@ -16,6 +16,7 @@ TorchRL conventions this module encodes once, so the transforms do not rediscove
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Mapping
 
 import torch
@@ -23,7 +24,14 @@ from tensordict import TensorDictBase
 from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
-__all__ = ["reset_mask", "require_key", "check_spec_key", "StateWriter", "InverseComposition"]
+__all__ = [
+    "reset_mask",
+    "require_key",
+    "check_spec_key",
+    "caller_stacklevel",
+    "StateWriter",
+    "InverseComposition",
+]
 
 
 def reset_mask(tensordict: TensorDictBase | None, batch_size: torch.Size) -> torch.Tensor:
@@ -49,6 +57,19 @@ def require_key(
     if last_dim is not None and value.shape[-1:] != (last_dim,):
         raise ValueError(f"{owner}: {key!r} must have shape [*B, {last_dim}], got {tuple(value.shape)}")
     return value
+
+
+def caller_stacklevel() -> int:
+    """The ``stacklevel`` that attributes a warning to the first caller outside torch, tensordict, TorchRL
+    and this package's transforms (a transform's hooks run several frames deep inside TorchRL)."""
+    inside = ("torch", "tensordict", "torchrl", "torchrl_residual.transforms")
+    frame, level = sys._getframe(1), 1  # the frame that calls warnings.warn is level 1
+    while frame is not None:
+        module = frame.f_globals.get("__name__", "")
+        if not any(module == name or module.startswith(name + ".") for name in inside):
+            return level
+        frame, level = frame.f_back, level + 1
+    return 1
 
 
 def check_spec_key(spec: Composite, key: str, owner: str, last_dim: int | None = None) -> TensorSpec:

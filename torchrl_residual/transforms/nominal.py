@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import warnings
+import weakref
 
 import torch
 from tensordict import TensorDictBase
@@ -16,9 +17,12 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 
 from ..geometry import check_unit_quat, pose_compose
-from ._base import StateWriter, check_spec_key, require_key, reset_mask
+from ._base import StateWriter, caller_stacklevel, check_spec_key, require_key, reset_mask
 
 __all__ = ["ProMPNominal", "NominalPolicy", "chi2_quantile"]
+
+#: The ProMPs whose out-of-distribution warning was issued (a run's training and evaluation envs share one).
+_WARNED: weakref.WeakSet = weakref.WeakSet()
 
 
 def chi2_quantile(confidence: float, dofs: int) -> float:
@@ -59,8 +63,8 @@ class ProMPNominal(StateWriter):
     reads), and :math:`z` to ``phase [*B, 1]``. On reset it also writes the Mahalanobis distance of the start
     under the unconditioned ProMP at :math:`z = 0`, ``start_mahalanobis [*B, 1]``, and whether it lies in
     the chi-square confidence region with ``D`` dofs, ``start_in_distribution [*B, 1]`` (the paper only
-    generalises to starts inside the demonstrated distribution; a warning is issued once per instance when
-    a start falls outside).
+    generalises to starts inside the demonstrated distribution; a warning is issued once per ProMP, the
+    first time a start falls outside: a run's training and evaluation envs share one).
 
     The basis, the unconditioned std and the orientation are precomputed at the ``nominal_steps + 1``
     phases the env can see. The grasp composition :math:`X_{TI} X_{IE}` (the maths of
@@ -132,7 +136,6 @@ class ProMPNominal(StateWriter):
         )
         self.state_keys = (weights_key, mahalanobis_key, in_distribution_key)
         self.nominal_steps, self.cond_std, self.confidence = nominal_steps, float(cond_std), float(confidence)
-        self._warned = False
 
         weight_mean = promp.weight_mean
         if weight_mean.ndim != 1:
@@ -302,15 +305,15 @@ class ProMPNominal(StateWriter):
         weights = weights.reshape(*batch, -1)  # [*B, D*N]
         dist = self.start_distance(start)  # [*B, 1]
         inside = dist.square() <= self.chi2_threshold  # [*B, 1]
-        if not self._warned and bool((~inside.reshape(-1) & mask).any()):
-            self._warned = True
+        if self.promp not in _WARNED and bool((~inside.reshape(-1) & mask).any()):
+            _WARNED.add(self.promp)
             worst = dist.reshape(-1)[mask].max().item()
             warnings.warn(
                 f"ProMPNominal: a start position lies outside the demonstrations' "
                 f"{self.confidence:.0%} region "
                 f"(Mahalanobis {worst:.2f} > {math.sqrt(self.chi2_threshold):.2f}); the nominal extrapolates "
-                "(paper, Sec. III-D). Reported once per transform; see the start_in_distribution key.",
-                stacklevel=2,
+                "(paper, Sec. III-D). Reported once per ProMP; see the start_in_distribution key.",
+                stacklevel=caller_stacklevel(),
             )
         step_count = require_key(tensordict_reset, self.step_count_key, "ProMPNominal", 1)
         tensordict_reset.update(self.nominal(weights, step_count))
