@@ -35,6 +35,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.envs import ObservationNorm, TransformedEnv
 
+from torchrl_residual.argtypes import at_least
 from torchrl_residual.geometry import quat_difference, quat_normalize
 from torchrl_residual.training.config import TrainConfig
 
@@ -201,10 +202,8 @@ def report(out: dict, env) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_policy_arguments(parser)
-    parser.add_argument("--episodes", type=int, default=10)
+    parser.add_argument("--episodes", type=at_least(1), default=10)
     args = parser.parse_args(argv)
-    if args.episodes < 1:
-        parser.error(f"--episodes: expected >= 1, got {args.episodes}")
     from torchrl_residual.training.envs import innermost_env
     from torchrl_residual.training.evaluation import evaluate
 

@@ -25,6 +25,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import nn
 
+from torchrl_residual.argtypes import at_least
 from torchrl_residual.geometry import quat_difference
 
 __all__ = ["step_response", "main"]
@@ -82,16 +83,14 @@ def main(argv: list[str] | None = None) -> dict:
     import json
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--lead", type=int, default=5, help="the row printed as 'response'")
-    parser.add_argument("--t0", type=int, default=15, help="the step the set-point steps at")
-    parser.add_argument("--starts", type=int, default=3, help="seeded starts 3000, 3001, ...")
+    parser.add_argument("--lead", type=at_least(0), default=5, help="the row printed as 'response'")
+    parser.add_argument("--t0", type=at_least(0), default=15, help="the step the set-point steps at")
+    parser.add_argument("--starts", type=at_least(1), default=3, help="seeded starts 3000, 3001, ...")
     parser.add_argument("--u", type=float, default=0.5, help="the step, in units of the residual range")
     parser.add_argument("overrides", nargs="*", help="Hydra overrides of conf/config.yaml")
     args = parser.parse_args(argv)
     if not 0 < args.u <= 1:
         parser.error(f"--u: expected a step in (0, 1], got {args.u}")
-    if args.lead < 0 or args.t0 < 0 or args.starts < 1:
-        parser.error("--lead and --t0: expected >= 0; --starts: expected >= 1")
     from hydra import compose, initialize_config_dir
 
     from torchrl_residual.training.config import validate_config

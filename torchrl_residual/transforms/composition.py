@@ -36,6 +36,13 @@ def _limits(value: float | Sequence[float], name: str) -> torch.Tensor:
     return limit
 
 
+def _non_unit(key: str, norms: str) -> ValueError:
+    return ValueError(
+        f"PoseComposition: {key!r} has a non-unit quaternion ({norms}, tolerance {UNIT_TOLERANCE}); "
+        "normalise it where it is written"
+    )
+
+
 def _split(pose: list[float]) -> tuple[list[float], list[float]]:
     return pose[:3], pose[3:]
 
@@ -236,10 +243,7 @@ class PoseComposition(InverseComposition):
             for key, q in ((self.current_pose_key, c_q), (self.nominal_key, n_q)):
                 norm = math.sqrt(sum(x * x for x in q))
                 if not abs(norm - 1.0) <= UNIT_TOLERANCE:  # NaN fails
-                    raise ValueError(
-                        f"PoseComposition: {key!r} has a non-unit quaternion (norm {norm}, "
-                        f"tolerance {UNIT_TOLERANCE}); normalise it where it is written"
-                    )
+                    raise _non_unit(key, f"norm {norm}")
         # the interpolant: lerp of the positions, slerp of the orientations with alpha clamped to [0, 1]
         p = [_lerp(x, y, a) for x, y in zip(c_p, n_p)]
         q = c_q if a <= 0.0 else n_q if a >= 1.0 else _slerp(c_q, n_q, a)
@@ -269,10 +273,7 @@ class PoseComposition(InverseComposition):
                 low[i] >= 1.0 - UNIT_TOLERANCE and high[i] <= 1.0 + UNIT_TOLERANCE
             ):
                 norms = torch.linalg.vector_norm((current, nominal)[i - 2][..., 3:], dim=-1).tolist()
-                raise ValueError(
-                    f"PoseComposition: {key!r} has a non-unit quaternion (norms {norms}, "
-                    f"tolerance {UNIT_TOLERANCE}); normalise it where it is written"
-                )
+                raise _non_unit(key, f"norms {norms}")
         return tuple(lo if lo == hi else None for lo, hi in zip(low[:2], high[:2]))
 
     def _read_bounds(self, env_leaf) -> None:
