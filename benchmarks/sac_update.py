@@ -5,8 +5,10 @@ with the phase), residual action 6. Both implementations do the same work per up
 from the current actor and the two target critics (no grad), both critic losses, the actor loss on the
 detached critics, the alpha loss, one backward, one Adam step, Polyak
 averaging of the target critics. They are timed in the same process, interleaved, on the same batch.
+The TorchRL update is also timed on every other available device (``--devices``, default: the CPU and
+each of CUDA and MPS that this machine has); the plain version runs on the CPU.
 
-    .venv/bin/python benchmarks/sac_update.py [--obs 7] [--updates 200] [--repeats 5]
+    .venv/bin/python benchmarks/sac_update.py [--obs 7] [--updates 200] [--repeats 5] [--devices cpu cuda]
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from torch.func import functional_call
 from torchrl.data import Bounded
 
 from torchrl_residual.training import SACConfig, SACLearner
+from torchrl_residual.training.devices import resolve_device
 
 
 class PlainSAC:
@@ -106,11 +109,19 @@ def make_batch(batch: int, obs_dim: int, act_dim: int) -> TensorDict:
     )
 
 
-def time_it(fn, n: int) -> float:
+def time_it(fn, n: int, device: torch.device | None = None) -> float:
+    synchronize = torch.cuda.synchronize if device is not None and device.type == "cuda" else (lambda: None)
+    synchronize()
     t0 = time.perf_counter()
     for _ in range(n):
         fn()
+    synchronize()  # queued GPU work counts
     return (time.perf_counter() - t0) / n
+
+
+def available_devices() -> list[str]:
+    """The CPU, then CUDA and MPS where this machine has them."""
+    return ["cpu"] + ["cuda"] * torch.cuda.is_available() + ["mps"] * torch.backends.mps.is_available()
 
 
 def main() -> None:
@@ -121,7 +132,14 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=200, help="updates per repeat")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--devices", nargs="+", default=None, help="default: every available device")
     args = parser.parse_args()
+    devices = args.devices or available_devices()
+    for name in devices:
+        try:
+            resolve_device(name)
+        except ValueError as err:
+            parser.error(str(err))
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
@@ -134,22 +152,26 @@ def main() -> None:
         td["next", "terminated"].squeeze(-1),
     )
     spec = Bounded(-1.0, 1.0, shape=(args.act,))
-    variants = {"torchrl SACLoss": SACLearner(SACConfig(), args.obs, spec, capacity=args.batch)}
+    config = SACConfig(buffer_size=max(args.batch, 100))
+    fns: dict[str, tuple] = {}  # name -> (update, device)
+    for name in devices:
+        device = torch.device(name)
+        agent, batch = SACLearner(config, args.obs, spec, device=device), td.to(device)
+        fns[f"torchrl SACLoss ({name})"] = (lambda a=agent, b=batch: a.update(b)), device
     plain = PlainSAC(args.obs, args.act)
-    fns = {name: (lambda a=agent: a.update(td)) for name, agent in variants.items()}
-    fns["plain pytorch"] = lambda: plain.update(*plain_args)
-    for fn in fns.values():  # warm-up
-        time_it(fn, 20)
+    fns["plain pytorch (cpu)"] = (lambda: plain.update(*plain_args)), torch.device("cpu")
+    for fn, device in fns.values():  # warm-up
+        time_it(fn, 20, device)
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(args.repeats):  # interleaved, so machine noise hits every variant alike
-        for name, fn in fns.items():
-            times[name].append(time_it(fn, args.updates))
+        for name, (fn, device) in fns.items():
+            times[name].append(time_it(fn, args.updates, device))
 
     print(
         f"SAC update, batch {args.batch}, obs {args.obs}, act {args.act}, 2x128 nets, "
-        f"{args.threads} thread(s), median of {args.repeats} x {args.updates} updates"
+        f"{args.threads} CPU thread(s), median of {args.repeats} x {args.updates} updates"
     )
-    base = statistics.median(times["plain pytorch"])
+    base = statistics.median(times["plain pytorch (cpu)"])
     for name, ts in times.items():
         med = statistics.median(ts)
         print(

@@ -15,6 +15,7 @@ total_frames: 6000          # policy steps of one trial; 100 steps per episode -
 resume: false               # continue from <run dir>/checkpoint.pt (pass hydra.run.dir=<that run's dir>)
 demos: null                 # null: the shipped default set (torchrl_residual.demos.DEFAULT_DEMOS); else a path
 num_threads: 1              # torch.set_num_threads
+device: cpu                 # networks, losses, replay and updates: cpu | cuda | cuda:N | mps (MuJoCo stays on the CPU)
 progress: true              # tqdm progress bar
 
 promp:
@@ -51,6 +52,10 @@ hydra:
     subdir: ${adaptation.name}_seed${seed}
   job:
     chdir: false
+  job_logging:
+    loggers:
+      absl: {level: WARNING}     # dm_control's import-time INFO lines (MuJoCo version, GL backend)
+      torchrl: {level: WARNING}  # storage and collector set-up lines
   help:
     app_name: train.py
     template: |-
@@ -62,7 +67,8 @@ hydra:
       python train.py adaptation=variance seed=1        the paper's variance-based adaptation
       python train.py adaptation=nominal                 the nominal alone, same evaluation
       python train.py env=toy total_frames=300           physics-free toy env: a quick check of the loop
-      python train.py resume=true hydra.run.dir=DIR      continue a killed run
+      python train.py resume=true hydra.run.dir=DIR      continue a run with its own config
+      python train.py resume=true hydra.run.dir=DIR total_frames=8000   extend a run
       python train.py -m adaptation=always,variance,distance seed=0,1,2,3,4
 
       Every key and its value: python train.py --cfg job

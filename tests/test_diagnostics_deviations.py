@@ -90,7 +90,7 @@ def test_replay_is_exact_and_one_step_and_held_agree_at_the_last_step():
 def test_critic_comparison_reads_every_q_network_and_reports_the_agreement():
     env = _toy_env()
     torch.manual_seed(0)
-    agent = SACLearner(SACConfig(), env.observation_spec["observation"].shape[-1], SPEC, capacity=100)
+    agent = SACLearner(SACConfig(buffer_size=100), env.observation_spec["observation"].shape[-1], SPEC)
     obs, act = torch.randn(3, env.observation_spec["observation"].shape[-1]), torch.rand(3, 6) * 2 - 1
     q = critic_values(agent, obs, act)
     assert q.shape == (2, 3) and not torch.equal(q[0], q[1])  # two independently initialised critics

@@ -11,7 +11,7 @@ from tensordict import TensorDict
 from torchrl.data import Bounded
 
 from torchrl_residual.geometry import axis_angle_to_quat
-from torchrl_residual.training import train, validate_config
+from torchrl_residual.training import load_checkpoint, train, validate_config
 from torchrl_residual.training.config import SACDirectionalConfig, TargetConfig
 from torchrl_residual.training.directional import DirectionalTargets, directional_target, pose_error
 from torchrl_residual.training.sac import SACDirectionalLearner
@@ -174,9 +174,9 @@ def test_targets_are_stored_per_finished_episode_across_collector_batches():
 
 def test_sac_actor_term_pulls_the_mean_towards_the_targets():
     torch.manual_seed(0)
-    cfg = SACDirectionalConfig(weight=100.0, batch_size=32, init_random_frames=0)
+    cfg = SACDirectionalConfig(weight=100.0, batch_size=32, init_random_frames=0, buffer_size=1000)
     spec, goal = Bounded(-1.0, 1.0, shape=(6,)), _pose([0, 0, 0])
-    learner = SACDirectionalLearner(cfg, 3, spec, 1000, MAX_DELTA, goal, goal)
+    learner = SACDirectionalLearner(cfg, 3, spec, MAX_DELTA, goal, goal)
     obs = torch.randn(64, 3)
     target = torch.full((64, 6), 0.5)
     episode = TensorDict(observation=obs, target=target, weight=torch.ones(64), batch_size=[64])
@@ -254,7 +254,7 @@ def test_resume_continues_the_learner_and_its_targets(tmp_path):
         _cfg("agent=directional", *TOY, "total_frames=200", "checkpoint.every_frames=100"), tmp_path
     )
     assert first["frames"] == 200
-    state = torch.load(tmp_path / "checkpoint.pt", weights_only=False)
+    state = load_checkpoint(tmp_path / "checkpoint.pt")
     assert len(state["learner"]["targets"]["episodes"]) > 0
     resumed = train(
         _cfg("agent=directional", *TOY, "total_frames=400", "checkpoint.every_frames=100", "resume=true"),

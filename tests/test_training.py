@@ -47,7 +47,7 @@ def _toy_env(*overrides):
 
 def _learner(seed=0, **agent):
     torch.manual_seed(seed)
-    return SACLearner(SACConfig(**agent), 8, SPEC, capacity=1000)
+    return SACLearner(SACConfig(**{"buffer_size": 1000, **agent}), 8, SPEC)
 
 
 def _batch(n=100, obs=8, seed=0):
@@ -141,7 +141,7 @@ def test_target_entropy_auto_is_minus_the_action_dim_and_a_number_overrides_it()
 def test_replay_buffer_stores_the_6d_residual_not_the_pose():
     torch.manual_seed(0)
     _, env = _toy_env("adaptation=always")
-    learner = SACLearner(SACConfig(), 8, env.full_action_spec_unbatched["action"], capacity=100)
+    learner = SACLearner(SACConfig(buffer_size=100), 8, env.full_action_spec_unbatched["action"])
     collector = Collector(
         env,
         learner.policy,

@@ -6,7 +6,7 @@ tau: 0.005                  # Polyak factor of the target critics
 alpha_init: 1.0             # learned entropy weight, initial value
 lr: 3.0e-4                  # Adam: actor, critics and entropy weight
 batch_size: 100
-buffer_size: null           # null: keeps every transition of the run
+buffer_size: 20000         # replay capacity; total_frames must fit (every transition of a run is kept)
 init_random_frames: 100     # uniform random residuals before the first update
 updates_per_frame: 1.0
 init_scale: 1.0             # initial policy std (before the tanh)

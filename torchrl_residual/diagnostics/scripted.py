@@ -149,8 +149,8 @@ def setup(args: argparse.Namespace, parser: argparse.ArgumentParser):
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from torchrl_residual.training.config import validate_config
     from torchrl_residual.training.envs import fit_nominal, make_training_env
+    from torchrl_residual.training.validation import validate_config
 
     conf = os.path.join(os.path.dirname(__file__), "..", "..", "conf")
     run, groups = None, []
@@ -162,6 +162,7 @@ def setup(args: argparse.Namespace, parser: argparse.ArgumentParser):
         except ValueError as err:
             parser.error(str(err))
         run.pop("logger", None)  # evaluation logs nothing
+        run.pop("device", None)  # and runs on this machine's CPU, wherever the run trained
         groups = [f"adaptation={run['adaptation']['name']}", f"env={run['env']['name']}"]
         groups.append(f"agent={run['agent']['name']}")
     with initialize_config_dir(config_dir=os.path.abspath(conf), version_base="1.3"):

@@ -93,8 +93,8 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"--u: expected a step in (0, 1], got {args.u}")
     from hydra import compose, initialize_config_dir
 
-    from torchrl_residual.training.config import validate_config
     from torchrl_residual.training.envs import fit_nominal, make_training_env, residual_range
+    from torchrl_residual.training.validation import validate_config
 
     conf = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", "conf"))
     with initialize_config_dir(config_dir=conf, version_base="1.3"):

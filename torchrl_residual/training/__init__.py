@@ -6,17 +6,19 @@
 """
 
 from .checkpoint import load_checkpoint, save_checkpoint
-from .config import SACConfig, TrainConfig, validate_config
+from .config import SACConfig, TrainConfig
 from .evaluation import EVAL_KEYS, evaluate, zero_residual_policy
 from .learners import Learner, make_learner
 from .loop import train
 from .replay import make_replay_buffer
 from .sac import SACLearner, make_loss, make_sac_modules
+from .validation import UsageError, validate_config
 
 __all__ = [
     "TrainConfig",
     "SACConfig",
     "validate_config",
+    "UsageError",
     "Learner",
     "make_learner",
     "SACLearner",

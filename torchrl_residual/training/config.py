@@ -1,25 +1,13 @@
 """The training configuration: one typed dataclass per group, registered in Hydra's ConfigStore.
 
 The dataclasses hold every default, type and range check. Hydra composes ``conf/config.yaml`` on top of
-:class:`TrainConfig` (registered as ``train_schema``), and :func:`validate_config` turns the composed
-config (or a plain dict, e.g. a run's ``summary.json``) into a :class:`TrainConfig`, raising ``ValueError``
-naming the key on the first bad value::
-
-    agent.lr: expected > 0, got 0
-    adaptation.gate.eps: expected > 0, got 0
+:class:`TrainConfig` (registered as ``train_schema``), and
+:func:`~torchrl_residual.training.validation.validate_config` turns the composed config (or a plain dict,
+e.g. a run's ``summary.json``) into a checked :class:`TrainConfig`.
 
 Ranges are declared once, as field metadata (:func:`bounded`, :func:`one_of`); checks between fields live
 in a ``check`` method of their dataclass. Learners are selected by ``agent.name`` and each has its own
 dataclass in :data:`AGENT_CONFIGS`.
-
-Examples:
-    >>> cfg = validate_config({"agent": {"name": "sac", "lr": 1e-3}})
-    >>> cfg.agent.lr, cfg.agent.gamma, cfg.adaptation.name
-    (0.001, 0.99, 'variance')
-    >>> validate_config({"eval": {"episodes": 0}})
-    Traceback (most recent call last):
-    ...
-    ValueError: eval.episodes: expected >= 1, got 0
 """
 
 from __future__ import annotations
@@ -31,8 +19,6 @@ from dataclasses import dataclass, field
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
-from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
 __all__ = [
     "TrainConfig",
@@ -52,7 +38,6 @@ __all__ = [
     "AGENT_CONFIGS",
     "bounded",
     "one_of",
-    "validate_config",
     "to_dict",
 ]
 
@@ -197,7 +182,7 @@ class SACConfig:
     alpha_init: float = bounded(1.0, gt=0.0)
     lr: float = bounded(3e-4, gt=0.0)  # Adam, actor, critics and entropy weight
     batch_size: int = bounded(100, ge=1)
-    buffer_size: Optional[int] = None  # noqa: UP045 (OmegaConf); None keeps every transition of the run
+    buffer_size: int = bounded(20_000, ge=1)  # replay capacity; a run's total_frames must fit in it
     init_random_frames: int = bounded(100, ge=0)
     updates_per_frame: float = bounded(1.0, gt=0.0)
     init_scale: float = bounded(1.0, gt=1e-4)  # the initial policy std before the tanh
@@ -206,7 +191,7 @@ class SACConfig:
 
     def check(self) -> list[tuple[str, str]]:
         errors = []
-        if self.buffer_size is not None and self.buffer_size < self.batch_size:
+        if self.buffer_size < self.batch_size:
             errors.append(
                 ("buffer_size", f"must be >= agent.batch_size ({self.batch_size}), got {self.buffer_size}")
             )
@@ -286,6 +271,9 @@ class TrainConfig:
     resume: bool = False  # continue from <run dir>/checkpoint.pt
     demos: Optional[str] = None  # noqa: UP045 (OmegaConf); None: the shipped default demonstrations
     num_threads: int = bounded(1, ge=1)  # torch.set_num_threads
+    device: str = (
+        "cpu"  # networks, losses, replay and updates (cpu, cuda, cuda:N, mps); MuJoCo runs on the CPU
+    )
     progress: bool = True  # tqdm progress bar
     promp: PrompConfig = field(default_factory=PrompConfig)
     residual: ResidualConfig = field(default_factory=ResidualConfig)
@@ -307,89 +295,6 @@ def register_configs() -> None:
 
 
 register_configs()
-
-
-def _range_error(value: Any, bounds: tuple) -> str | None:
-    gt, ge, lt, le = bounds
-    if isinstance(value, float) and not math.isfinite(value):
-        return f"expected a finite number, got {value}"
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return f"expected a number, got {value!r}"
-    for limit, ok, op in ((gt, lambda v, x: v > x, ">"), (ge, lambda v, x: v >= x, ">="),
-                          (lt, lambda v, x: v < x, "<"), (le, lambda v, x: v <= x, "<=")):  # fmt: skip
-        if limit is not None and not ok(value, limit):
-            return f"expected {op} {limit:g}, got {value:g}"
-    return None
-
-
-def _check(node: Any, path: str) -> None:
-    """Raise ``ValueError("<path>.<field>: ...")`` on the first field of ``node`` (and below) out of range."""
-    for f in dataclasses.fields(node):
-        value, key = getattr(node, f.name), f"{path}{f.name}"
-        message = None
-        if "bounds" in f.metadata and value is not None:
-            message = _range_error(value, f.metadata["bounds"])
-        elif "choices" in f.metadata and value not in f.metadata["choices"]:
-            message = f"expected one of {list(f.metadata['choices'])}, got {value!r}"
-        elif f.metadata.get("widths") and (not value or min(value) < 1):
-            message = f"expected a non-empty list of positive integers, got {value}"
-        if message is not None:
-            raise ValueError(f"{key}: {message}")
-        if dataclasses.is_dataclass(value):
-            _check(value, f"{key}.")
-    for name, message in node.check() if hasattr(node, "check") else ():
-        raise ValueError(f"{path}{name}: {message}")
-
-
-def _check_components(cfg: TrainConfig) -> None:
-    """Build what the config names once (the gate, the env config), so that a bad argument fails now."""
-    from hydra.errors import InstantiationException
-    from hydra.utils import instantiate
-
-    try:
-        instantiate(cfg.adaptation.gate)
-    except InstantiationException as err:
-        cause = err.__cause__ if err.__cause__ is not None else err
-        prefix = "adaptation.gate." if isinstance(cause, ValueError) else "adaptation.gate: "
-        raise ValueError(f"{prefix}{cause}") from err
-    if cfg.env.name == "ubongo":
-        from torchrl_residual.envs import UbongoEnvConfig
-
-        try:
-            UbongoEnvConfig.from_dict(cfg.env.config)
-        except ValueError as err:
-            raise ValueError(f"env.config: {err}") from err
-
-
-def validate_config(cfg: DictConfig | Mapping | TrainConfig) -> TrainConfig:
-    """The checked :class:`TrainConfig` of a composed Hydra config or a (partial) plain mapping.
-
-    Missing keys take the dataclasses' defaults; the learner's dataclass is chosen by ``agent.name``.
-
-    Raises:
-        ValueError: naming the first invalid key and what is wrong with it.
-    """
-    if isinstance(cfg, TrainConfig):
-        cfg = to_dict(cfg)
-    if isinstance(cfg, DictConfig):
-        cfg = OmegaConf.to_container(cfg, resolve=True)
-    if not isinstance(cfg, Mapping):
-        raise ValueError(f"config: expected a mapping, got {type(cfg).__name__}")
-    agent_name = dict(cfg.get("agent") or {}).get("name", "sac")
-    if agent_name not in AGENT_CONFIGS:
-        raise ValueError(f"agent.name: expected one of {list(AGENT_CONFIGS)}, got {agent_name!r}")
-    schema = OmegaConf.structured(TrainConfig)
-    schema.agent = OmegaConf.structured(AGENT_CONFIGS[agent_name])
-    try:
-        out = OmegaConf.to_object(OmegaConf.merge(schema, cfg))
-    except OmegaConfBaseException as err:
-        key = getattr(err, "full_key", None) or "config"
-        raise ValueError(f"{key}: {str(getattr(err, 'msg', err)).splitlines()[0]}") from None
-    if out.adaptation.gate is None:
-        out.adaptation.gate = dict(DEFAULT_GATE)
-    _check(out, "")
-    _check_components(out)
-    return out
 
 
 def to_dict(cfg: TrainConfig) -> dict[str, Any]:

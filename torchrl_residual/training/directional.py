@@ -230,17 +230,27 @@ class DirectionalLearner:
         action_spec: the residual action spec (``[-1, 1]^6``).
         max_delta: the residual range per axis ``[6]`` (metres, radians).
         goal, ee_goal: the interest object's and the end-effector's goal poses ``[7]``.
+        device: where the policy and its regression live (the targets are kept on the CPU and each sampled
+            batch is moved here).
     """
 
     init_random_frames = 0
 
     def __init__(
-        self, cfg: DirectionalConfig, obs_dim: int, action_spec: TensorSpec, max_delta, goal, ee_goal
-    ):
-        self.cfg = cfg
+        self, cfg: DirectionalConfig, obs_dim: int, action_spec: TensorSpec, max_delta, goal, ee_goal,
+        device: torch.device | str = "cpu",
+    ):  # fmt: skip
+        self.cfg, self.device = cfg, torch.device(device)
         act_dim = action_spec.shape[-1]
         self.actor = TensorDictModule(_TanhMLP(obs_dim, act_dim, cfg.hidden), ["observation"], ["action"])
-        noise = AdditiveGaussianModule(action_spec, sigma_init=cfg.noise, sigma_end=cfg.noise, safe=True)
+        self.actor.to(self.device)
+        noise = AdditiveGaussianModule(
+            action_spec.to(self.device),
+            sigma_init=cfg.noise,
+            sigma_end=cfg.noise,
+            safe=True,
+            device=self.device,
+        )
         self.eval_policy = copy.deepcopy(self.actor) if cfg.average < 1.0 else self.actor  # the average
         self.policy = TensorDictSequential(self.eval_policy, noise)  # the average explores, pi is refit
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
@@ -252,7 +262,7 @@ class DirectionalLearner:
         if finished == 0 or len(self.targets) == 0:
             return {}
         for _ in range(finished * self.cfg.updates_per_episode):
-            batch = self.targets.sample(self.cfg.batch_size)
+            batch = self.targets.sample(self.cfg.batch_size).to(self.device)
             error = self.actor.module(batch["observation"]) - batch["target"]  # [N, 6]
             loss = (batch["weight"] * error.pow(2).sum(-1)).mean()
             self.optimizer.zero_grad(set_to_none=True)

@@ -36,20 +36,20 @@ class Learner(Protocol):
 
 def make_learner(cfg: TrainConfig, env: EnvBase) -> Learner:
     """The learner of ``cfg.agent`` for the residual training env ``env``."""
+    from .devices import resolve_device
     from .directional import DirectionalLearner
     from .envs import goal_frames, innermost_env, residual_range
     from .sac import SACDirectionalLearner, SACLearner
 
     obs_dim = env.observation_spec["observation"].shape[-1]
     action_spec = env.full_action_spec_unbatched["action"]
+    device = resolve_device(cfg.device)
     if cfg.agent.name == "sac":
-        return SACLearner(cfg.agent, obs_dim, action_spec, capacity=cfg.total_frames)
+        return SACLearner(cfg.agent, obs_dim, action_spec, device)
     res, max_delta = cfg.residual, residual_range(cfg.residual)
     goal, ee_goal, _ = goal_frames(innermost_env(env), res.obs_position_scale, res.obs_orientation_scale)
     if cfg.agent.name == "directional":
-        return DirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal)
+        return DirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device)
     if cfg.agent.name == "sac_directional":
-        return SACDirectionalLearner(
-            cfg.agent, obs_dim, action_spec, cfg.total_frames, max_delta, goal, ee_goal
-        )
+        return SACDirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device)
     raise ValueError(f"agent.name: no learner {cfg.agent.name!r}")

@@ -30,11 +30,14 @@ from .checkpoint import (
     set_env_rng_state,
     set_rng_state,
 )
-from .config import TrainConfig, to_dict, validate_config
+from .config import TrainConfig, to_dict
+from .devices import on_device
 from .envs import NominalModel, fit_nominal, make_training_env
 from .evaluation import EVAL_KEYS, evaluate, zero_residual_policy
 from .learners import make_learner
 from .logging import MetricsHistory, make_logger, plot_learning_curves, plot_promp, write_summary, write_video
+from .resume import override_keys, resumed_config
+from .validation import validate_config
 
 __all__ = ["train"]
 
@@ -136,8 +139,19 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
     return summary
 
 
-def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str, Any]:
+def train(
+    cfg: DictConfig | dict | TrainConfig, run_dir: str | Path, overrides: list[str] | None = None
+) -> dict[str, Any]:
     """Train (or, for the nominal, only evaluate) one run; every output goes to ``run_dir``.
+
+    With ``resume=true`` the run continues from ``<run_dir>/checkpoint.pt`` with the config stored there:
+    ``cfg`` may change only the safe keys (:func:`~torchrl_residual.training.resume.resumed_config`).
+
+    Args:
+        cfg: the run's config (a composed Hydra config, a plain mapping or a :class:`TrainConfig`).
+        run_dir: where every output goes.
+        overrides: the command line's overrides (``train.py``); on resume only the keys they set are
+            compared with the run's config. ``None`` compares every key.
 
     Returns:
         the summary written to ``summary.json``.
@@ -145,6 +159,13 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
     t_start = time.perf_counter()
     cfg = validate_config(cfg)
     run_dir = Path(run_dir)
+    state = None
+    if cfg.resume:  # the run's own config, before anything is built or written
+        state = load_checkpoint(run_dir / CHECKPOINT_NAME)
+        stored = state.get("config")
+        if stored is not None:
+            changed = None if overrides is None else override_keys(overrides)
+            cfg = validate_config(resumed_config(stored, to_dict(cfg), changed))
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(cfg.num_threads)
     _seed_everything(cfg.seed)
@@ -172,12 +193,16 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
 
     # ---- learner; resume if asked
     learner = make_learner(cfg, env)
+    # the envs step on the CPU; the learner's policies act from cfg.device (one transfer, OnDevice)
+    behaviour, deterministic = (
+        on_device(learner.policy, cfg.device),
+        on_device(learner.eval_policy, cfg.device),
+    )
     frames = episodes = 0
     next_eval, next_ckpt = 0, ck.every_frames or math.inf
     ckpt_path = run_dir / CHECKPOINT_NAME
     logger_id = None
-    if cfg.resume:
-        state = load_checkpoint(ckpt_path)
+    if state is not None:
         learner.load_state_dict(state["learner"])
         set_rng_state(state["rng"])
         set_env_rng_state(env, state["env_rng"])
@@ -186,14 +211,14 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
         history = MetricsHistory(run_dir / "metrics.csv", state["history"])
         episode_log = MetricsHistory(run_dir / "episodes.csv", state["episode_rows"])
         logger_id = state.get("logger_id")
-        log.info("resumed from %s at %d frames", ckpt_path, frames)
+        log.info("resumed from %s at %d frames (overrides: %s)", ckpt_path, frames, overrides)
     logger = make_logger(cfg, run_dir, exp_name, run_id=logger_id)
     if logger_id is None and logger is not None and hasattr(logger, "experiment"):
         logger_id = getattr(logger.experiment, "id", None)
     last_train: dict[str, float] = {}
 
     def evaluate_now() -> dict:
-        metrics = evaluate(eval_env, learner.eval_policy, ev.episodes, ev.seed)
+        metrics = evaluate(eval_env, deterministic, ev.episodes, ev.seed)
         history.append(
             {"frames": frames, "episodes": episodes, **{k: metrics[k] for k in EVAL_KEYS}, **last_train}
         )
@@ -213,6 +238,7 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
             "history": history.rows,
             "episode_rows": episode_log.rows,
             "logger_id": logger_id,
+            "config": to_dict(cfg),
         }
         save_checkpoint(ckpt_path, state)
 
@@ -228,7 +254,7 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
     if remaining > 0:
         collector = Collector(
             env,
-            learner.policy,
+            behaviour,
             frames_per_batch=min(cfg.collector.frames_per_batch, remaining),
             total_frames=remaining,
             init_random_frames=max(0, learner.init_random_frames - frames),
@@ -279,7 +305,7 @@ def train(cfg: DictConfig | dict | TrainConfig, run_dir: str | Path) -> dict[str
     extra.update(
         {k.removeprefix("train/"): v for k, v in last_train.items() if k in ("train/alpha", "train/updates")}
     )
-    summary = _finish(cfg, run_dir, history, final, nominal, learner.eval_policy, eval_env, extra)
+    summary = _finish(cfg, run_dir, history, final, nominal, deterministic, eval_env, extra)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):
         logger.experiment.finish()
     eval_env.close(raise_if_closed=False)

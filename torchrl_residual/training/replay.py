@@ -8,6 +8,7 @@ transform state that only the env needs (the conditioned ProMP weights) is dropp
 
 from __future__ import annotations
 
+import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
@@ -17,8 +18,11 @@ __all__ = ["make_replay_buffer", "DROPPED_KEYS", "prepare_for_replay"]
 DROPPED_KEYS = ("env_action", "nominal_weights", "collector")
 
 
-def make_replay_buffer(batch_size: int = 100, size: int = 1_000_000) -> TensorDictReplayBuffer:
-    """A ``TensorDictReplayBuffer`` (``LazyTensorStorage`` of ``size``), batches of ``batch_size``.
+def make_replay_buffer(
+    batch_size: int = 100, size: int = 1_000_000, device: torch.device | str = "cpu"
+) -> TensorDictReplayBuffer:
+    """A ``TensorDictReplayBuffer`` (a ``LazyTensorStorage`` of ``size`` on ``device``), batches of
+    ``batch_size``.
 
     Examples:
         >>> rb = make_replay_buffer(batch_size=2, size=10)
@@ -30,7 +34,7 @@ def make_replay_buffer(batch_size: int = 100, size: int = 1_000_000) -> TensorDi
             raise ValueError(f"{name}: expected a positive integer, got {v!r}")
     if size < batch_size:
         raise ValueError(f"size: the buffer ({size}) must hold at least one batch ({batch_size})")
-    return TensorDictReplayBuffer(storage=LazyTensorStorage(size), batch_size=batch_size)
+    return TensorDictReplayBuffer(storage=LazyTensorStorage(size, device=device), batch_size=batch_size)
 
 
 def prepare_for_replay(data: TensorDictBase, action_dim: int | None = None) -> TensorDictBase:

@@ -125,26 +125,31 @@ class SACLearner:
         cfg: the SAC config.
         obs_dim: the width of the agent's ``observation``.
         action_spec: the residual action spec (``env.full_action_spec_unbatched["action"]``).
-        capacity: replay capacity when ``cfg.buffer_size`` is ``None`` (the run's frame budget).
+        device: where the networks, the loss, the replay storage and the updates live (the collected
+            batches arrive on the CPU and are moved here once, in ``learn``).
 
     Examples:
         >>> from torchrl.data import Bounded
-        >>> learner = SACLearner(SACConfig(), 8, Bounded(-1.0, 1.0, shape=(6,)), capacity=6000)
+        >>> learner = SACLearner(SACConfig(), 8, Bounded(-1.0, 1.0, shape=(6,)))
         >>> learner.init_random_frames, len(learner.replay)
         (100, 0)
     """
 
-    def __init__(self, cfg: SACConfig, obs_dim: int, action_spec: TensorSpec, capacity: int):
-        self.cfg = cfg
-        self.action_spec = _action_leaf(action_spec)
+    def __init__(
+        self, cfg: SACConfig, obs_dim: int, action_spec: TensorSpec, device: torch.device | str = "cpu"
+    ):
+        self.cfg, self.device = cfg, torch.device(device)
+        self.action_spec = _action_leaf(action_spec).to(self.device)
         self.actor, self.qvalue = make_sac_modules(cfg, obs_dim, self.action_spec)
+        self.actor.to(self.device)
+        self.qvalue.to(self.device)
         # the collector samples the squashed Gaussian; the evaluation takes tanh(loc) (DETERMINISTIC)
         self.policy = self.eval_policy = self.actor
         self.init_random_frames = cfg.init_random_frames
         self.loss, self.target_updater = make_loss(cfg, self.actor, self.qvalue)
+        self.loss.to(self.device)  # log alpha and the target entropy; the networks are there already
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
-        size = cfg.buffer_size or max(capacity, cfg.batch_size)
-        self.replay = make_replay_buffer(cfg.batch_size, size)
+        self.replay = make_replay_buffer(cfg.batch_size, cfg.buffer_size, device=self.device)
         self.updates = 0
 
     def actor_loss_extra(self) -> torch.Tensor | None:
@@ -168,7 +173,7 @@ class SACLearner:
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Store the collected batch ``data [T]`` and update; ``frames`` counts every frame so far."""
-        self.replay.extend(prepare_for_replay(data, self.action_spec.shape[-1]))
+        self.replay.extend(prepare_for_replay(data, self.action_spec.shape[-1]).to(self.device))
         new = frames - max(frames - data.numel(), self.cfg.init_random_frames)  # frames after the random ones
         if new <= 0 or len(self.replay) < self.cfg.batch_size:
             return {}
@@ -207,20 +212,21 @@ class SACDirectionalLearner(SACLearner):
 
     Args:
         cfg: SAC's config plus ``weight`` (lambda) and the ``target``.
-        obs_dim, action_spec, capacity: as :class:`SACLearner`.
+        obs_dim, action_spec, device: as :class:`SACLearner`.
         max_delta: the residual range per axis ``[6]``.
         goal, ee_goal: the interest object's and the end-effector's goal poses ``[7]``.
     """
 
-    def __init__(self, cfg: SACDirectionalConfig, obs_dim: int, action_spec: TensorSpec, capacity: int,
-                 max_delta: torch.Tensor, goal: torch.Tensor, ee_goal: torch.Tensor):  # fmt: skip
-        super().__init__(cfg, obs_dim, action_spec, capacity)
+    def __init__(self, cfg: SACDirectionalConfig, obs_dim: int, action_spec: TensorSpec,
+                 max_delta: torch.Tensor, goal: torch.Tensor, ee_goal: torch.Tensor,
+                 device: torch.device | str = "cpu"):  # fmt: skip
+        super().__init__(cfg, obs_dim, action_spec, device)
         self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal)
 
     def actor_loss_extra(self) -> torch.Tensor | None:
         if len(self.targets) == 0 or self.cfg.weight == 0:
             return None
-        batch = self.targets.sample(self.cfg.batch_size)
+        batch = self.targets.sample(self.cfg.batch_size).to(self.device)
         loc = self.actor.module[0](batch.select("observation"))["loc"]  # [N, 6], the actor's mean
         return self.cfg.weight * (torch.tanh(loc) - batch["target"]).pow(2).sum(-1).mean()
 
