@@ -26,6 +26,15 @@ CASES = [
     ("torchrl_residual.envs.video", ["--out", "x.mp4", "--gains", "soft"], "invalid choice: 'soft'"),
     ("torchrl_residual.diagnostics.scripted", ["--episodes", "0"], "--episodes: expected >= 1"),
     ("torchrl_residual.diagnostics.step_response", ["--lead", "-1"], "expected >= 0"),
+    ("torchrl_residual.diagnostics.deviations", ["--starts", "0"], "--starts: expected >= 1, got 0"),
+    ("torchrl_residual.diagnostics.deviations", ["--delta", "1.5"], "--delta: expected a number in (0, 1]"),
+    ("torchrl_residual.diagnostics.deviations", ["--steps", "-3"], "--steps: expected >= 0"),
+    ("torchrl_residual.demos.record", ["--out", "d.npz", "--num-demos", "1"], "--num-demos: expected >= 2"),
+    ("torchrl_residual.demos.record", ["--out", "d.npz", "--seed", "x"], "expected an integer, got 'x'"),
+    ("torchrl_residual.promp.plot", ["missing.npz"], "no such file: 'missing.npz'"),
+    ("torchrl_residual.promp.plot", ["--num-basis", "1"], "--num-basis: expected >= 2"),
+    ("torchrl_residual.promp.plot", ["--cond-std", "0"], "--cond-std: expected > 0"),
+    ("torchrl_residual.promp.plot", ["--cond-std", "nan"], "expected a finite number"),
 ]
 
 
@@ -39,6 +48,18 @@ def test_bad_arguments_print_usage_and_the_problem(module, argv, message, capsys
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert err.startswith("usage:") and message in err
+
+
+def test_a_demonstration_file_that_does_not_load_is_an_argument_error(tmp_path, capsys):
+    from torchrl_residual.promp.plot import main
+
+    bad = tmp_path / "bad.csv"
+    bad.write_text("not,a,demonstration\n1,2\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(bad), "--out", str(tmp_path / "p.png")])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith("usage:") and "demos: " in err and "Traceback" not in err
 
 
 def test_gain_choices_are_the_presets_of_the_code():

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
+from torchrl_residual.argtypes import at_least
 from torchrl_residual.demos.dataset import save_demonstrations
 from torchrl_residual.demos.demonstrator import record_demonstrations
 
@@ -19,11 +20,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         description="Record scripted human demonstrations of the red shape in the target frame (npz).",
     )
     parser.add_argument("--out", required=True, help="output .npz file")
-    parser.add_argument("--num-demos", type=int, default=5, help="number of demonstrations (>= 2, default 5)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument(
+        "--num-demos", type=at_least(2), default=5, help="number of demonstrations (default 5)"
+    )
+    parser.add_argument("--seed", type=at_least(0), default=0, help="random seed (default 0)")
     args = parser.parse_args(argv)
-    if args.num_demos < 2:
-        parser.error(f"--num-demos must be at least 2, got {args.num_demos}")
     if not args.out.lower().endswith(".npz"):
         parser.error(f"--out must end in .npz, got {args.out}")
     demos = record_demonstrations(args.num_demos, seed=args.seed)

@@ -31,6 +31,8 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_residual.argtypes import at_least, in_unit_interval
+
 __all__ = ["Deviation", "return_to_go", "replay_deviations", "critic_values", "summarize", "main"]
 
 
@@ -206,9 +208,11 @@ def main(argv: list[str] | None = None) -> dict:
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_policy_arguments(parser)
-    parser.add_argument("--starts", type=int, default=6, help="eval starts 0 .. N-1")
-    parser.add_argument("--steps", type=int, nargs="+", default=[42, 48, 54, 60], help="the steps t0")
-    parser.add_argument("--delta", type=float, default=0.3)
+    parser.add_argument("--starts", type=at_least(1), default=6, help="eval starts 0 .. N-1")
+    parser.add_argument("--steps", type=at_least(0), nargs="+", default=[42, 48, 54, 60], help="the steps t0")
+    parser.add_argument(
+        "--delta", type=in_unit_interval, default=0.3, help="the deviation, in residual units"
+    )
     parser.add_argument("--held", choices=("true", "false"), default="true", help="also the held deviations")
     args = parser.parse_args(argv)
     cfg, env, policy, agent = setup(args, parser)

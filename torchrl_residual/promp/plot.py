@@ -24,6 +24,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
+from torchrl_residual.argtypes import at_least, existing_file, positive_float  # noqa: E402
 from torchrl_residual.promp.promp import ProMP  # noqa: E402
 
 __all__ = ["plot_promp", "sample_start", "main"]
@@ -146,15 +147,26 @@ def main(argv: Sequence[str] | None = None) -> dict:
     from torchrl_residual.demos import DEFAULT_DEMOS, load_demonstrations
 
     parser = argparse.ArgumentParser(description="Draw the paper's Fig. 3 for a demonstration file.")
-    parser.add_argument("demos", nargs="?", default=str(DEFAULT_DEMOS), help="demonstrations (.npz or .csv)")
+    parser.add_argument(
+        "demos",
+        nargs="?",
+        type=existing_file,
+        default=str(DEFAULT_DEMOS),
+        help="demonstrations (.npz or .csv)",
+    )
     parser.add_argument("--out", default="promp.png", help="output image (PNG)")
-    parser.add_argument("--num-basis", type=int, default=10, help="basis functions per dimension")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the new start drawn at z = 0")
-    parser.add_argument("--cond-std", type=float, default=1e-3, help="std of the start observation [m]")
+    parser.add_argument("--num-basis", type=at_least(2), default=10, help="basis functions per dimension")
+    parser.add_argument("--seed", type=at_least(0), default=0, help="seed of the new start drawn at z = 0")
+    parser.add_argument(
+        "--cond-std", type=positive_float, default=1e-3, help="std of the start observation [m]"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
 
-    demos = load_demonstrations(args.demos)
+    try:
+        demos = load_demonstrations(args.demos)
+    except ValueError as err:
+        parser.error(f"demos: {err}")
     trajectories = [d.position for d in demos]
     promp = ProMP.fit(trajectories, num_basis=args.num_basis)
     start = sample_start(promp, args.seed)

@@ -58,7 +58,8 @@ def _log(logger, metrics: dict[str, float], step: int) -> None:
 
 class _EpisodeTracker:
     """One row per finished training episode (the paper's own metric: the exploring policy's episodes):
-    its index, the frames so far, return, steps until it ended, success and the gate's mean beta."""
+    its index, the frames so far, return, steps until it ended, success, the gate's mean beta, and whether a
+    physics blow-up ended it (``unstable``, 0 for envs without the flag)."""
 
     def __init__(self, log: MetricsHistory):
         self.log, self.beta_sum, self.steps = log, 0.0, 0  # the open episode's beta sum and length
@@ -66,6 +67,7 @@ class _EpisodeTracker:
     def add(self, data, frames_before: int) -> list[dict]:
         done = data["next", "done"].reshape(-1)  # [T]
         beta = data["beta"].reshape(-1).float()  # [T]
+        unstable = data.get(("next", "unstable"), torch.zeros_like(done)).reshape(-1)  # [T]
         rows, start = [], 0
         for end in done.nonzero().reshape(-1).tolist():
             self.beta_sum += float(beta[start : end + 1].sum())
@@ -77,7 +79,14 @@ class _EpisodeTracker:
                 "steps": self.steps,
                 "success": float(data["next", "terminated"][end]),
                 "beta_mean": self.beta_sum / self.steps,
+                "unstable": float(unstable[end]),
             }
+            if row["unstable"]:
+                log.warning(
+                    "episode %d ended in a physics blow-up at frame %d; training goes on",
+                    row["episode"],
+                    row["frames"],
+                )
             self.log.append(row)
             rows.append(row)
             self.beta_sum, self.steps, start = 0.0, 0, end + 1
@@ -88,6 +97,26 @@ class _EpisodeTracker:
     def success_rate(self, last: int) -> float | None:
         recent = self.log.rows[-last:]
         return sum(r["success"] for r in recent) / len(recent) if recent else None
+
+
+#: What must be finite in a collected batch before a learner sees it.
+_FINITE_KEYS = ("observation", "action", ("next", "observation"), ("next", "reward"))
+
+
+def _refuse_non_finite(data, frames_before: int) -> None:
+    """Raise ``ValueError`` naming the key and the frame of the first NaN or Inf in a batch ``[T]``."""
+    for key in _FINITE_KEYS:
+        value = data.get(key, None)
+        if value is None or not value.is_floating_point():
+            continue
+        bad = ~torch.isfinite(value.reshape(value.shape[0], -1)).all(-1)  # [T]
+        if bool(bad.any()):
+            t = int(bad.nonzero()[0])
+            name = key if isinstance(key, str) else "/".join(key)
+            raise ValueError(
+                f"collected batch: {name} is not finite at frame {frames_before + t + 1} (step {t} of the "
+                f"batch): {value[t].tolist()}; refused before it reaches the learner and its replay"
+            )
 
 
 def _record_video(cfg: TrainConfig, nominal: NominalModel, policy, path: Path) -> Path | None:
@@ -261,6 +290,7 @@ def train(
             auto_register_policy_transforms=False,
         )
         for data in collector:
+            _refuse_non_finite(data, frames)
             finished = tracker.add(data, frames)
             frames += data.numel()
             train_metrics = {f"train/{k}": v for k, v in learner.learn(data, frames).items()}
@@ -271,6 +301,7 @@ def train(
             if finished:
                 train_metrics["train/episode_reward"] = float(np.mean([r["return"] for r in finished]))
                 train_metrics["train/success"] = float(np.mean([r["success"] for r in finished]))
+                train_metrics["train/unstable_episodes"] = sum(r["unstable"] for r in episode_log.rows)
             last_train.update(train_metrics)
             _log(logger, train_metrics, frames)
 
@@ -300,6 +331,7 @@ def train(
         "frames": frames,
         "episodes": episodes,
         "train/success_last20": tracker.success_rate(20),
+        "unstable_episodes": int(sum(r["unstable"] for r in episode_log.rows)),
         "wall_clock_s": time.perf_counter() - t_start,
     }
     extra.update(
