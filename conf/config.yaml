@@ -6,7 +6,7 @@ defaults:
   - train_schema
   - _self_                 # first: a group option may set keys of this file (agent=directional does)
   - adaptation: variance   # nominal | always | variance | distance | time | delayed
-  - env: ubongo            # ubongo (MuJoCo Panda) | toy (physics-free PoseLagEnv, for smoke tests)
+  - env: ubongo            # ubongo (MuJoCo Panda) | toy (physics-free PoseLagEnv, for smoke tests) | custom (yours)
   - agent: sac             # sac (the paper) | directional | sac_directional
   - logger: wandb          # wandb (offline by default) | csv | none
 

@@ -7,6 +7,13 @@ A hand-written energy-based swing-up (plus PD catch near the top) is the nominal
 sees ``observation = [cos th, sin th, thdot]`` and acts in [-1, 1]. Run:
 
     python docs/examples/residual_pendulum.py
+
+The same pieces train a residual through ``train.py`` (``env=custom``: :func:`make_pendulum` builds the env,
+:func:`swing_up` the nominal module; SAC, evaluation, logging and checkpoints as for the Panda):
+
+    PYTHONPATH=docs/examples python train.py env=custom env.make._target_=residual_pendulum.make_pendulum \
+        env.nominal._target_=residual_pendulum.swing_up env.policy_obs_keys=[pendulum_obs] env.max_steps=200 \
+        env.residual_scale=0.5 adaptation=delayed adaptation.gate.start_step=20 total_frames=2000
 """
 
 from __future__ import annotations
@@ -39,13 +46,20 @@ class SwingUp(torch.nn.Module):
         return torque.unsqueeze(-1), features  # [*B, 1], [*B, 3]
 
 
+def make_pendulum() -> PendulumEnv:
+    """The base env (``env.make`` of ``train.py env=custom``)."""
+    return PendulumEnv()
+
+
+def swing_up() -> TensorDictModule:
+    """The nominal module (``env.nominal``): the swing-up torque and the agent's features."""
+    return TensorDictModule(SwingUp(), in_keys=["th", "thdot"], out_keys=["nominal_action", "pendulum_obs"])
+
+
 def make_env(start_step: int = 20, scale: float = 0.5, seed: int = 3):
-    base = PendulumEnv()
+    base = make_pendulum()
     base.set_seed(seed)
-    nominal = NominalPolicy(
-        TensorDictModule(SwingUp(), in_keys=["th", "thdot"], out_keys=["nominal_action", "pendulum_obs"]),
-        out_key="nominal_action",
-    )
+    nominal = NominalPolicy(swing_up(), out_key="nominal_action")
     return make_residual_env(
         base,
         nominal,

@@ -155,12 +155,35 @@ class VideoConfig:
 
 @dataclass
 class EnvSelection:
-    """The base env: ``ubongo`` (the MuJoCo Panda; ``config`` goes to ``UbongoEnvConfig.from_dict``) or
-    ``toy`` (the physics-free ``PoseLagEnv``; ``config`` is its keyword arguments)."""
+    """The base env: ``ubongo`` (the MuJoCo Panda; ``config`` goes to ``UbongoEnvConfig.from_dict``),
+    ``toy`` (the physics-free ``PoseLagEnv``; ``config`` is its keyword arguments), or ``custom``: your own
+    TorchRL env, built by the ``make`` node (Hydra ``_target_``, called without arguments, then seeded), with
+    the nominal built by the ``nominal`` node (a ``TensorDictModule`` writing ``nominal_key``), composed by
+    ``ResidualAction`` (``a = alpha a_nom + beta residual_scale a_res``). The ProMP nominal, the pose
+    composition and the grasp belong to ``ubongo`` and ``toy``."""
 
-    name: str = one_of("ubongo", ("ubongo", "toy"))
+    name: str = one_of("ubongo", ("ubongo", "toy", "custom"))
     config: dict[str, Any] = field(default_factory=dict)  # keys missing here keep their defaults
     video: Optional[VideoConfig] = field(default_factory=VideoConfig)  # noqa: UP045 (OmegaConf)
+    make: Optional[dict[str, Any]] = None  # noqa: UP045 (OmegaConf); custom: the base env factory (_target_)
+    nominal: Optional[dict[str, Any]] = None  # noqa: UP045 (OmegaConf); custom: the nominal module factory (_target_)
+    nominal_key: str = "nominal_action"  # custom: the key the nominal module writes
+    residual_scale: Any = 1.0  # custom: s, a number or one per action dimension
+    policy_obs_keys: Optional[list[str]] = None  # noqa: UP045 (OmegaConf); custom: the agent's observation; None: the env's own
+    max_steps: Optional[int] = bounded(None, ge=1)  # noqa: UP045 (OmegaConf); custom: the episode length (a StepCounter)
+
+    def check(self) -> list[tuple[str, str]]:
+        custom = ("make", "nominal")
+        if self.name != "custom":
+            return [(k, "is for env=custom only") for k in custom if getattr(self, k) is not None]
+        errors = []
+        for key in custom:
+            node = getattr(self, key)
+            if not isinstance(node, dict) or not node.get("_target_") or node.get("_target_") == "???":
+                errors.append((key, f"env=custom needs env.{key}._target_ (a factory), got {node!r}"))
+        if self.max_steps is None:
+            errors.append(("max_steps", "env=custom needs the episode length in policy steps"))
+        return errors
 
 
 @dataclass

@@ -9,7 +9,11 @@ the adaptation's gate (``adaptation.gate``, instantiated by Hydra) and
 :func:`~torchrl_residual.transforms.make_residual_env`.
 
 ``env.name=toy`` swaps the MuJoCo env for the physics-free :class:`torchrl_residual.testing.PoseLagEnv`
-with synthetic demonstrations (smoke tests of the training loop).
+with synthetic demonstrations (smoke tests of the training loop). ``env.name=custom`` trains on any TorchRL
+env: ``env.make`` builds it, ``env.nominal`` builds the nominal module, wrapped in
+:class:`~torchrl_residual.transforms.NominalPolicy` and composed by
+:class:`~torchrl_residual.transforms.ResidualAction`; there is no ProMP (:func:`fit_nominal` returns
+``None``).
 """
 
 from __future__ import annotations
@@ -63,10 +67,13 @@ def _demonstrations(cfg: TrainConfig) -> tuple[list[torch.Tensor], list[torch.Te
     return [d.position for d in demos], [d.quaternion for d in demos]
 
 
-def fit_nominal(cfg: TrainConfig) -> NominalModel:
-    """Fit the ProMP and the orientation mean to the configured demonstrations (paper Sec. III-B, IV-A)."""
+def fit_nominal(cfg: TrainConfig) -> NominalModel | None:
+    """Fit the ProMP and the orientation mean to the configured demonstrations (paper Sec. III-B, IV-A);
+    ``None`` for ``env=custom``, whose nominal is the user's module."""
     from torchrl_residual.promp import OrientationMean, ProMP
 
+    if cfg.env.name == "custom":
+        return None
     positions, quaternions = _demonstrations(cfg)
     num_basis, scores = cfg.promp.num_basis, None
     if num_basis == "auto":
@@ -99,15 +106,39 @@ def _base_env(cfg: TrainConfig, seed: int, from_pixels: bool):
     return make_env(cfg.env.config, seed=seed, **kwargs)
 
 
-def make_training_env(cfg: TrainConfig, nominal: NominalModel, seed: int, *, video: bool = False):
+def _custom_env(cfg: TrainConfig, seed: int):
+    """``env=custom``: the user's env and nominal module, the adaptation's gate, ``ResidualAction``."""
+    from torchrl_residual.transforms import NominalPolicy, ResidualAction, make_residual_env
+
+    e = cfg.env
+    base = instantiate(e.make)
+    base.set_seed(seed)
+    nominal = NominalPolicy(instantiate(e.nominal), out_key=e.nominal_key)
+    env = make_residual_env(
+        base,
+        nominal,
+        instantiate(cfg.adaptation.gate),
+        ResidualAction(nominal_key=e.nominal_key, scale=e.residual_scale),
+        policy_obs_keys=e.policy_obs_keys,
+        max_steps=e.max_steps,
+    )
+    env.set_seed(seed)
+    return env
+
+
+def make_training_env(cfg: TrainConfig, nominal: NominalModel | None, seed: int, *, video: bool = False):
     """The residual env: base env seeded with ``seed``, ProMP nominal, the adaptation's gate, composition.
 
     Returns:
         a ``TransformedEnv`` whose agent-side action is the 6-D residual and whose ``observation`` is
-        ``ee_pose`` (+ ``phase`` with ``residual.include_phase``), normalised around the end-effector's goal.
+        ``ee_pose`` (+ ``phase`` with ``residual.include_phase``), normalised around the end-effector's goal;
+        for ``env=custom`` the action is the env's own shape in ``[-1, 1]`` and the observation
+        ``env.policy_obs_keys``.
     """
     from torchrl_residual.transforms import PoseComposition, ProMPNominal, make_residual_env
 
+    if cfg.env.name == "custom":
+        return _custom_env(cfg, seed)
     res = cfg.residual
     base = _base_env(cfg, seed, from_pixels=video)
     prompnominal = ProMPNominal(

@@ -17,7 +17,7 @@ from collections.abc import Callable
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.envs import EnvBase
+from torchrl.envs import EnvBase, StepCounter
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 __all__ = ["EVAL_KEYS", "evaluate", "episode_limit", "zero_residual_policy", "episode_metrics"]
@@ -27,7 +27,11 @@ EVAL_KEYS = ("eval/success_rate", "eval/steps_to_success", "eval/return")
 
 
 def episode_limit(env: EnvBase) -> int:
-    """The env's episode length in policy steps (Ubongo: ``config.max_steps``; toy: its horizon)."""
+    """The env's episode length in policy steps (Ubongo: ``config.max_steps``; toy: its horizon; another
+    env: the ``max_steps`` of a ``StepCounter`` in its transforms)."""
+    for transform in getattr(env, "transform", ()):
+        if isinstance(transform, StepCounter) and transform.max_steps is not None:
+            return int(transform.max_steps)
     base = getattr(env, "base_env", env)
     config = getattr(base, "config", None)
     if config is not None and hasattr(config, "max_steps"):

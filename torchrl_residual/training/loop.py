@@ -137,15 +137,16 @@ def _record_video(cfg: TrainConfig, nominal: NominalModel, policy, path: Path) -
 def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dict, nominal, policy, eval_env,
             extra: dict) -> dict:  # fmt: skip
     """The run's figures, video and ``summary.json``."""
-    eval_env.set_seed(cfg.eval.seed)
-    start = eval_env.reset()["interest_pose"][..., :3].reshape(-1)  # the first eval start [3]
     plot_learning_curves(
         history, run_dir / "learning_curves.png", title=f"{cfg.adaptation.name}, seed {cfg.seed}"
     )
-    try:
-        plot_promp(nominal, start, cfg.residual.cond_std, run_dir / "promp.png")
-    except Exception as err:  # a figure must not lose a run's results
-        log.warning("ProMP figure skipped: %s", err)
+    if nominal is not None:  # the ProMP (env=custom has its own nominal)
+        eval_env.set_seed(cfg.eval.seed)
+        start = eval_env.reset()["interest_pose"][..., :3].reshape(-1)  # the first eval start [3]
+        try:
+            plot_promp(nominal, start, cfg.residual.cond_std, run_dir / "promp.png")
+        except Exception as err:  # a figure must not lose a run's results
+            log.warning("ProMP figure skipped: %s", err)
     try:
         video = _record_video(cfg, nominal, policy, run_dir / "final_policy.mp4")
     except Exception as err:  # rendering is optional; a run's results must not be lost to it
@@ -159,8 +160,8 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
         "adaptation": cfg.adaptation.name,
         "agent": cfg.agent.name,
         "seed": cfg.seed,
-        "num_basis": nominal.num_basis,
-        "basis_scores": nominal.basis_scores,
+        "num_basis": None if nominal is None else nominal.num_basis,
+        "basis_scores": None if nominal is None else nominal.basis_scores,
         "video": None if video is None else video.name,
         "config": to_dict(cfg),
     }

@@ -92,6 +92,37 @@ def _check_components(cfg: TrainConfig) -> None:
             UbongoEnvConfig.from_dict(cfg.env.config)
         except ValueError as err:
             raise ValueError(f"env.config: {err}") from err
+    if cfg.env.name == "custom":
+        _check_custom_env(cfg)
+
+
+#: Learners whose targets need the Panda's poses and goal (ee_pose, interest_pose, nominal_pose).
+POSE_LEARNERS = ("directional", "sac_directional")
+#: Gates that read what only the ProMP nominal writes.
+PROMP_GATES = {"VarianceGate": "std (nominal_std)"}
+
+
+def _check_custom_env(cfg: TrainConfig) -> None:
+    from hydra.utils import get_object
+
+    if cfg.agent.name in POSE_LEARNERS:
+        raise ValueError(
+            f"agent.name: {cfg.agent.name!r} learns from the end-effector's and the interest object's pose "
+            "error, which env=custom does not have; use agent=sac"
+        )
+    gate = str(cfg.adaptation.gate.get("_target_", "")).rsplit(".", 1)[-1]
+    if gate in PROMP_GATES:
+        raise ValueError(
+            f"adaptation: {cfg.adaptation.name!r} ({gate}) reads the ProMP nominal's {PROMP_GATES[gate]}, "
+            "which env=custom does not have; use adaptation=always, time, delayed or nominal (distance reads "
+            "a pose key)"
+        )
+    for key in ("make", "nominal"):
+        target = getattr(cfg.env, key)["_target_"]
+        try:
+            get_object(target)
+        except Exception as err:  # ImportError, AttributeError, ValueError from Hydra's locate
+            raise ValueError(f"env.{key}._target_: cannot import {target!r} ({err})") from None
 
 
 class UsageError(ValueError):
