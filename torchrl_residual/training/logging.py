@@ -7,6 +7,8 @@
 * :func:`plot_learning_curves`: ``learning_curves.png``, eval success rate, steps to success and return vs
   frames (the three panels of the paper's Fig. 5).
 * :func:`write_video`: an MP4 from ``uint8 [T, H, W, 3]`` frames with ``imageio`` + ``imageio-ffmpeg``.
+* :class:`RunMedia`: the logger TorchRL's ``VideoRecorder`` writes the final-policy clip to, and the figures:
+  files in the run dir, and media in the W&B run.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import json
 import logging as _pylogging
 import math
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -31,6 +34,7 @@ __all__ = [
     "plot_learning_curves",
     "write_video",
     "plot_promp",
+    "RunMedia",
 ]
 
 log = _pylogging.getLogger("torchrl_residual.training")
@@ -53,6 +57,8 @@ def make_logger(cfg: TrainConfig, run_dir: str | os.PathLike, exp_name: str, run
         return get_logger("csv", logger_name=os.path.join(run_dir, "logs"), experiment_name=exp_name)
     mode = cfg.logger.mode
     os.environ["WANDB_MODE"] = mode
+    # wandb's own import of a deprecated OpenTelemetry module: not this run's business
+    warnings.filterwarnings("ignore", message=r"The opentelemetry\._logs module", category=DeprecationWarning)
     os.environ.setdefault("WANDB_SILENT", "true")
     return get_logger(
         "wandb",
@@ -217,3 +223,43 @@ def plot_promp(nominal, start, cond_std: float, path: str | os.PathLike) -> Path
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+class RunMedia:
+    """A run's videos and figures: kept as files in the run dir, and sent to the logger's run where it holds
+    media (W&B: ``wandb.Video`` / ``wandb.Image`` of the files), whatever the backend (``csv``, ``none``).
+
+    It is the logger TorchRL's :class:`~torchrl.record.VideoRecorder` writes to: ``log_video`` takes the
+    recorder's ``uint8 [1, T, C, H, W]`` clip.
+
+    Args:
+        run_dir: where the files go.
+        logger: the run's TorchRL logger (:func:`make_logger`), or ``None``.
+        fps: the video's frame rate (10: the policy rate).
+    """
+
+    def __init__(self, run_dir: str | os.PathLike, logger=None, fps: int = 10):
+        self.run_dir, self.logger, self.fps = Path(run_dir), logger, fps
+
+    def _wandb(self):
+        experiment = getattr(self.logger, "experiment", None)
+        return experiment if type(self.logger).__name__ == "WandbLogger" else None
+
+    def log_video(self, name: str, video, step: int | None = None, **kwargs) -> Path:
+        """Write ``video`` ``[1, T, C, H, W]`` to ``<run_dir>/<name>.mp4`` and log that file."""
+        frames = np.asarray(video[0].permute(0, 2, 3, 1))  # [T, H, W, C]
+        path = write_video(frames, self.run_dir / f"{name}.mp4", fps=kwargs.get("fps", self.fps))
+        run = self._wandb()
+        if run is not None:
+            import wandb
+
+            run.log({name: wandb.Video(str(path), format="mp4")}, step=step)
+        return path
+
+    def log_image(self, name: str, path: str | os.PathLike | None, step: int | None = None) -> None:
+        """Log the figure file ``path`` (already written) as an image."""
+        run = self._wandb()
+        if run is not None and path is not None and Path(path).exists():
+            import wandb
+
+            run.log({name: wandb.Image(str(path))}, step=step)

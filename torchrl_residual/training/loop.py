@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from omegaconf import DictConfig
 from torchrl.collectors import Collector
+from torchrl.record import PixelRenderTransform, VideoRecorder
 from tqdm.auto import tqdm
 
 from .checkpoint import (
@@ -35,7 +36,7 @@ from .devices import on_device
 from .envs import NominalModel, fit_nominal, make_training_env
 from .evaluation import EVAL_KEYS, evaluate, zero_residual_policy
 from .learners import make_learner
-from .logging import MetricsHistory, make_logger, plot_learning_curves, plot_promp, write_summary, write_video
+from .logging import MetricsHistory, RunMedia, make_logger, plot_learning_curves, plot_promp, write_summary
 from .resume import override_keys, resumed_config
 from .validation import validate_config
 
@@ -119,36 +120,43 @@ def _refuse_non_finite(data, frames_before: int) -> None:
             )
 
 
-def _record_video(cfg: TrainConfig, nominal: NominalModel, policy, path: Path) -> Path | None:
-    """MP4 of the deterministic policy on the first eval start (Ubongo only: the toy has no camera)."""
+def _record_video(cfg: TrainConfig, nominal: NominalModel, policy, media: RunMedia, step: int) -> Path | None:
+    """MP4 of the deterministic policy on the first eval start (Ubongo only: the toy has no camera), by
+    TorchRL's ``PixelRenderTransform`` and ``VideoRecorder`` writing to the run's media logger."""
     if not cfg.eval.video or cfg.env.video is None:
         return None
     env = make_training_env(cfg, nominal, seed=cfg.eval.seed, video=True)
-    frames: list[np.ndarray] = []
+    env.append_transform(PixelRenderTransform(out_keys=["pixels"]))
+    recorder = VideoRecorder(logger=media, tag="final_policy", in_keys=["pixels"], skip=1, make_grid=False)
+    env.append_transform(recorder)
     try:
-        evaluate(
-            env, policy, 1, cfg.eval.seed, on_step=lambda e, td: frames.append(env.base_env.render().numpy())
-        )
-        return write_video(frames, path)
+        evaluate(env, policy, 1, cfg.eval.seed)
+        path = media.run_dir / "final_policy.mp4"
+        recorder.dump(step=step)
+        return path if path.exists() else None
     finally:
         env.close(raise_if_closed=False)
 
 
 def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dict, nominal, policy, eval_env,
-            extra: dict) -> dict:  # fmt: skip
-    """The run's figures, video and ``summary.json``."""
-    plot_learning_curves(
+            extra: dict, media: RunMedia) -> dict:  # fmt: skip
+    """The run's figures, video and ``summary.json``; figures and video also go to the logger's run."""
+    step = int(extra["frames"])
+    curves = plot_learning_curves(
         history, run_dir / "learning_curves.png", title=f"{cfg.adaptation.name}, seed {cfg.seed}"
     )
+    media.log_image("learning_curves", curves, step)
     if nominal is not None:  # the ProMP (env=custom has its own nominal)
         eval_env.set_seed(cfg.eval.seed)
         start = eval_env.reset()["interest_pose"][..., :3].reshape(-1)  # the first eval start [3]
         try:
-            plot_promp(nominal, start, cfg.residual.cond_std, run_dir / "promp.png")
+            media.log_image(
+                "promp", plot_promp(nominal, start, cfg.residual.cond_std, run_dir / "promp.png"), step
+            )
         except Exception as err:  # a figure must not lose a run's results
             log.warning("ProMP figure skipped: %s", err)
     try:
-        video = _record_video(cfg, nominal, policy, run_dir / "final_policy.mp4")
+        video = _record_video(cfg, nominal, policy, media, step)
     except Exception as err:  # rendering is optional; a run's results must not be lost to it
         log.warning("video skipped: %s", err)
         video = None
@@ -217,7 +225,9 @@ def train(
         _log(logger, {k: final[k] for k in EVAL_KEYS}, 0)
         env.close(raise_if_closed=False)
         extra = {"frames": 0, "episodes": 0, "wall_clock_s": time.perf_counter() - t_start}
-        summary = _finish(cfg, run_dir, history, final, nominal, policy, eval_env, extra)
+        summary = _finish(
+            cfg, run_dir, history, final, nominal, policy, eval_env, extra, RunMedia(run_dir, logger)
+        )
         eval_env.close(raise_if_closed=False)
         return summary
 
@@ -338,7 +348,8 @@ def train(
     extra.update(
         {k.removeprefix("train/"): v for k, v in last_train.items() if k in ("train/alpha", "train/updates")}
     )
-    summary = _finish(cfg, run_dir, history, final, nominal, deterministic, eval_env, extra)
+    media = RunMedia(run_dir, logger)
+    summary = _finish(cfg, run_dir, history, final, nominal, deterministic, eval_env, extra, media)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):
         logger.experiment.finish()
     eval_env.close(raise_if_closed=False)
