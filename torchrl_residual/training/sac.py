@@ -178,7 +178,7 @@ class SACLearner:
         if new <= 0 or len(self.replay) < self.cfg.batch_size:
             return {}
         for _ in range(max(1, round(new * self.cfg.updates_per_frame))):
-            out = self.update(self.replay.sample())
+            out = self.update(self.replay.sample().to(self.device))  # a restored replay may sit on the CPU
         metrics = {k: float(v) for k, v in out.items() if v.ndim == 0}
         return {**metrics, "updates": float(self.updates)}
 

@@ -1,0 +1,102 @@
+"""The study report on a fake study of tiny toy runs: figures, the table's means, and bad study dirs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import statistics
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from torchrl_residual.report import load_runs, main, write_report
+from torchrl_residual.study import main as study_main
+from torchrl_residual.study import run_dir
+from torchrl_residual.training import train
+
+ROOT = Path(__file__).resolve().parents[1]
+TOY = ["env=toy", "logger=none", "progress=false", "residual.nominal_steps=15", "eval.episodes=2",
+       "eval.every_frames=50", "checkpoint.every_frames=0", "total_frames=100",
+       "agent.init_random_frames=20"]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("study")
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        for strategy in ("nominal", "always", "delayed"):
+            for seed in (0, 1):
+                gate = ["adaptation.gate.start_step=5"] if strategy == "delayed" else []
+                cfg = compose("config", overrides=[*TOY, f"adaptation={strategy}", f"seed={seed}", *gate])
+                train(cfg, run_dir(out, "sac", strategy, seed))
+    return out
+
+
+def test_the_report_writes_the_figures_and_the_tables_means(study, tmp_path):
+    tables = write_report(study, tmp_path)
+    for name in ("fig7_sac.png", "eval_sac.png", "fig7_best.png", "results.md"):
+        assert (tmp_path / name).stat().st_size > 1000 or name == "results.md", name
+    rows = {r["strategy"]: r for r in tables["sac"]}
+    assert set(rows) == {"nominal", "always", "delayed"}
+    for strategy in ("always", "delayed"):
+        summaries = [
+            json.loads((run_dir(study, "sac", strategy, s) / "summary.json").read_text()) for s in (0, 1)
+        ]
+        final = [s["eval/success_rate"] for s in summaries]
+        assert rows[strategy]["final"][0] == pytest.approx(statistics.fmean(final))
+        assert rows[strategy]["final"][1] == pytest.approx(statistics.stdev(final))
+        ret = [s["eval/return"] for s in summaries]
+        assert rows[strategy]["return"][0] == pytest.approx(statistics.fmean(ret))
+        # the training-episode success over the last 20 episodes, from the rows of episodes.csv
+        last20 = []
+        for seed in (0, 1):
+            lines = (run_dir(study, "sac", strategy, seed) / "episodes.csv").read_text().splitlines()[1:]
+            header = (
+                (run_dir(study, "sac", strategy, seed) / "episodes.csv")
+                .read_text()
+                .splitlines()[0]
+                .split(",")
+            )
+            success = [float(line.split(",")[header.index("success")]) for line in lines][-20:]
+            last20.append(sum(success) / len(success))
+        assert rows[strategy]["train_last20"][0] == pytest.approx(statistics.fmean(last20))
+    assert rows["nominal"]["train_last20"] is None and rows["nominal"]["seeds"] == 2
+    text = (tmp_path / "results.md").read_text()
+    assert "| always | 2 |" in text and "![sac](fig7_sac.png)" in text
+
+
+def test_bad_study_dirs_are_named(study, tmp_path, capsys):
+    with pytest.raises(ValueError, match=r"no run directories .* below"):
+        load_runs(tmp_path)
+    broken = tmp_path / "broken"
+    shutil.copytree(run_dir(study, "sac", "always", 0), broken / "sac" / "always" / "seed0")
+    (broken / "sac" / "always" / "seed0" / "metrics.csv").unlink()
+    with pytest.raises(ValueError, match=r"seed0 has a summary.json but no metrics.csv"):
+        load_runs(broken)
+    mixed = tmp_path / "mixed"
+    for seed in (0, 1):
+        shutil.copytree(run_dir(study, "sac", "always", seed), mixed / f"seed{seed}")
+    summary = json.loads((mixed / "seed1" / "summary.json").read_text())
+    summary["config"]["total_frames"] = 400
+    (mixed / "seed1" / "summary.json").write_text(json.dumps(summary))
+    with pytest.raises(
+        ValueError, match=r"sac / always mixes budgets \(total_frames\): .*seed0 \(100\), .*seed1 \(400\)"
+    ):
+        load_runs(mixed)
+    with pytest.raises(SystemExit):  # the CLI: argparse's usage line and the problem
+        main([str(tmp_path / "empty-nothing")])
+    assert "is not a directory" in capsys.readouterr().err
+
+
+def test_the_study_command_skips_finished_runs_and_checks_its_arguments(study, capsys):
+    paths = study_main(["--out", str(study), "--agents", "sac", "--strategies", "always", "--seeds", "0", "1",
+                        "--frames", "100"])  # fmt: skip
+    assert paths == [run_dir(study, "sac", "always", s) for s in (0, 1)]  # both finished: nothing ran
+    assert not (paths[0] / "study_run.log").exists()
+    with pytest.raises(SystemExit):
+        study_main(["--out", str(study), "--frames", "300"])  # another budget into the same study
+    assert "another budget" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        study_main(["--strategies", "sometimes"])
+    assert "invalid choice: 'sometimes'" in capsys.readouterr().err

@@ -1,0 +1,217 @@
+"""The study's report: the paper's Fig. 7 from run directories, the eval curves and the tables.
+
+    python -m torchrl_residual.report runs/study --out docs/results
+
+It reads only run directories (any folder below the study dir holding a ``summary.json``, so hand-made
+runs count too) and groups them by learner (``agent``) and strategy (``adaptation``) as their
+``summary.json`` says.
+It writes, per learner:
+
+* ``fig7_<learner>.png``: the paper's three panels over training episodes (the exploring policy's own
+  episodes, ``episodes.csv``): average reward per episode, steps until the episode succeeds, success rate;
+  the mean over seeds with a band of one standard deviation, one colour per strategy, the nominal as a red
+  dashed line (its deterministic evaluation: it has no training episodes);
+* ``eval_<learner>.png``: the deterministic evaluation over frames (``metrics.csv``), in the same layout;
+* ``fig7_best.png``: the best strategy of each learner (by final eval success) overlaid;
+* ``results.md``: one table per learner, mean +- std over seeds of the final and best eval success, the
+  training-episode success over the last 20 episodes, steps to success, return and seconds per run.
+
+Episode curves are smoothed per seed with a running mean over ``--window`` episodes (10) before averaging.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from torchrl_residual.argtypes import at_least  # noqa: E402
+
+__all__ = ["Run", "load_runs", "table_rows", "write_report", "main"]
+
+PANELS = (
+    ("return", "average reward per episode"),
+    ("steps", "steps until success"),
+    ("success", "success rate"),
+)
+#: The nominal's evaluation metric drawn in each training-episode panel.
+NOMINAL_KEYS = {"return": "eval/return", "steps": "eval/steps_to_success", "success": "eval/success_rate"}
+EVAL_PANELS = (("eval/return", "eval return"), ("eval/steps_to_success", "eval steps to success"),
+               ("eval/success_rate", "eval success rate"))  # fmt: skip
+
+
+class Run:
+    """One run directory: its ``summary.json``, ``metrics.csv`` rows and ``episodes.csv`` rows."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.summary = json.loads((path / "summary.json").read_text())
+        metrics = path / "metrics.csv"
+        if not metrics.exists():
+            raise ValueError(f"report: {path} has a summary.json but no metrics.csv")
+        self.metrics = _read_csv(metrics)
+        episodes = path / "episodes.csv"
+        self.episodes = _read_csv(episodes) if episodes.exists() else []
+        self.agent, self.strategy = self.summary["agent"], self.summary["adaptation"]
+        self.budget = int(self.summary["config"]["total_frames"])
+
+
+def _read_csv(path: Path) -> list[dict[str, float]]:
+    with open(path) as f:
+        return [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
+
+
+def load_runs(study: Path) -> dict[str, dict[str, list[Run]]]:
+    """``{learner: {strategy: [runs]}}`` of every run dir below ``study``; the nominal under every learner.
+
+    Raises:
+        ValueError: naming the path: no runs, a run without ``metrics.csv``, or runs with different budgets
+            under one learner and strategy.
+    """
+    study = Path(study)
+    if not study.is_dir():
+        raise ValueError(f"report: {study} is not a directory")
+    runs = [Run(p.parent) for p in sorted(study.rglob("summary.json"))]
+    if not runs:
+        raise ValueError(f"report: no run directories (with a summary.json) below {study}")
+    groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        groups[run.agent][run.strategy].append(run)
+    for agent, strategies in groups.items():
+        for strategy, members in strategies.items():
+            budgets = {r.budget for r in members}
+            if len(budgets) > 1 and strategy != "nominal":
+                shown = ", ".join(f"{r.path} ({r.budget})" for r in members)
+                raise ValueError(f"report: {agent} / {strategy} mixes budgets (total_frames): {shown}")
+    nominal = [r for s in groups.values() for r in s.pop("nominal", [])]
+    learners = {a: dict(s) for a, s in groups.items() if s}
+    for strategies in learners.values():
+        if nominal:
+            strategies["nominal"] = nominal
+    return learners
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
+
+
+def table_rows(strategies: dict[str, list[Run]]) -> list[dict]:
+    """Per strategy: ``(mean, std)`` over seeds of the final and best eval success, the training success
+    over the last 20 episodes, the eval steps to success and return, and seconds per run."""
+    rows = []
+    for strategy, runs in sorted(strategies.items()):
+        s = [r.summary for r in runs]
+        last20 = [r.summary.get("train/success_last20") for r in runs]
+        rows.append({
+            "strategy": strategy,
+            "seeds": len(runs),
+            "final": _mean_std([x["eval/success_rate"] for x in s]),
+            "best": _mean_std([x["best/success_rate"] for x in s]),
+            "train_last20": None if None in last20 else _mean_std(last20),
+            "steps": _mean_std([x["eval/steps_to_success"] for x in s]),
+            "return": _mean_std([x["eval/return"] for x in s]),
+            "seconds": _mean_std([x["wall_clock_s"] for x in s]),
+        })  # fmt: skip
+    return rows
+
+
+def _smooth(values: list[float], window: int) -> np.ndarray:
+    x = np.asarray(values, dtype=float)
+    return np.array([x[max(0, i - window + 1) : i + 1].mean() for i in range(len(x))])
+
+
+def _band(ax, curves: list[np.ndarray], x0: float, dx: float, label: str, color) -> None:
+    n = min(len(c) for c in curves)
+    stack = np.stack([c[:n] for c in curves])  # [seeds, n]
+    x = x0 + dx * np.arange(n)
+    mean, std = stack.mean(0), stack.std(0)
+    ax.plot(x, mean, color=color, label=label)
+    ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2)
+
+
+def _figure(strategies: dict[str, list[Run]], path: Path, title: str, window: int, evaluation: bool) -> Path:
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    panels = EVAL_PANELS if evaluation else PANELS
+    colors = plt.get_cmap("tab10")
+    for i, (strategy, runs) in enumerate(sorted(strategies.items())):
+        for ax, (key, name) in zip(axes, panels):
+            if strategy == "nominal":  # the paper's red dashed line: the nominal's own evaluation
+                level = statistics.fmean(r.summary[key if evaluation else NOMINAL_KEYS[key]] for r in runs)
+                ax.axhline(level, color="red", linestyle="--", label="nominal")
+            elif evaluation:
+                curves = [np.array([row[key] for row in r.metrics]) for r in runs]
+                step = runs[0].metrics[1]["frames"] if len(runs[0].metrics) > 1 else 1.0
+                _band(ax, curves, 0.0, step, strategy, colors(i))
+            elif all(r.episodes for r in runs):
+                curves = [_smooth([e[key] for e in r.episodes], window) for r in runs]
+                _band(ax, curves, 0.0, 1.0, strategy, colors(i))
+            ax.set_xlabel("frames" if evaluation else "episode")
+            ax.set_title(name)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _cell(value) -> str:
+    return "-" if value is None else f"{value[0]:.2f} +- {value[1]:.2f}"
+
+
+def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dict]]:
+    """Figures and ``results.md`` of the study dir ``study`` into ``out``; returns the tables' rows."""
+    learners = load_runs(study)
+    out.mkdir(parents=True, exist_ok=True)
+    tables, best = {}, {}
+    lines = [f"# Results of {study}", ""]
+    for agent, strategies in sorted(learners.items()):
+        _figure(strategies, out / f"fig7_{agent}.png", f"{agent}: training episodes", window, False)
+        _figure(strategies, out / f"eval_{agent}.png", f"{agent}: evaluation", window, True)
+        rows = tables[agent] = table_rows(strategies)
+        learned = [r for r in rows if r["strategy"] != "nominal"]
+        if learned:
+            top = max(learned, key=lambda r: r["final"][0])["strategy"]
+            best[f"{agent} {top}"] = strategies[top]
+        lines += [f"## {agent}", "", f"![{agent}](fig7_{agent}.png)", "",
+                  "| strategy | seeds | final eval success | best | training success, last 20 | eval steps | "
+                  "eval return | s / run |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+        for r in rows:
+            lines.append(f"| {r['strategy']} | {r['seeds']} | {_cell(r['final'])} | {_cell(r['best'])} | "
+                         f"{_cell(r['train_last20'])} | {_cell(r['steps'])} | {_cell(r['return'])} | "
+                         f"{_cell(r['seconds'])} |")  # fmt: skip
+        lines.append("")
+    if best:
+        _figure(best, out / "fig7_best.png", "best strategy of each learner", window, False)
+    (out / "results.md").write_text("\n".join(lines))
+    return tables
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_residual.report", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("study", type=Path, help="a study dir (python -m torchrl_residual.study) or any runs")
+    parser.add_argument("--out", type=Path, default=Path("docs/results"))
+    parser.add_argument("--window", type=at_least(1), default=10, help="episodes in the running mean")
+    args = parser.parse_args(argv)
+    try:
+        tables = write_report(args.study, args.out, args.window)
+    except ValueError as err:
+        parser.error(str(err))
+    print(f"{args.out / 'results.md'}: {', '.join(f'{a} ({len(r)} strategies)' for a, r in tables.items())}")
+    return tables
+
+
+if __name__ == "__main__":
+    main()

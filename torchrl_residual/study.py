@@ -1,0 +1,83 @@
+"""The paper's study (Sec. IV-B): every strategy on every seed for every learner, one ``train.py`` run each.
+
+    python -m torchrl_residual.study --out runs/study [--agents sac directional] [--frames 6000] [--jobs 2]
+    python -m torchrl_residual.report runs/study --out docs/results
+
+Runs go to ``<out>/<agent>/<strategy>/seed<s>`` (Hydra run dirs of ``train.py``), ``--jobs`` processes at
+a time (one per core, each on one thread). A run with a ``summary.json`` has finished and is not run again,
+so an interrupted study resumes where it stopped. ``<out>/study.json`` records the study's arguments. Extra
+arguments are Hydra overrides for every run (``eval.every_frames=1000``). The per-run budget is
+``--frames``; the nominal (``adaptation=nominal``) only evaluates.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+from torchrl_residual.argtypes import at_least
+
+__all__ = ["STRATEGIES", "AGENTS", "run_dir", "launch", "main"]
+
+ROOT = Path(__file__).resolve().parents[1]
+#: The paper's strategies (``conf/adaptation``) and the learners (``conf/agent``).
+STRATEGIES = ("nominal", "always", "variance", "distance", "time", "delayed")
+AGENTS = ("sac", "directional", "sac_directional")
+
+
+def run_dir(out: Path, agent: str, strategy: str, seed: int) -> Path:
+    return Path(out) / agent / strategy / f"seed{seed}"
+
+
+def launch(path: Path, agent: str, strategy: str, seed: int, frames: int, overrides: list[str]) -> int:
+    """One ``train.py`` run into ``path`` (skipped when it has finished before); its exit code."""
+    if (path / "summary.json").exists():
+        return 0
+    path.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, str(ROOT / "train.py"), f"agent={agent}", f"adaptation={strategy}", f"seed={seed}",
+           f"total_frames={frames}", "logger=csv", "progress=false", "eval.video=false",
+           f"hydra.run.dir={path}", *overrides]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with open(path / "study_run.log", "w") as log:
+        return subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
+
+
+def main(argv: list[str] | None = None) -> list[Path]:
+    parser = argparse.ArgumentParser(
+        prog="python -m torchrl_residual.study", description=__doc__.splitlines()[0]
+    )
+    parser.add_argument("--out", type=Path, default=Path("runs/study"))
+    parser.add_argument("--agents", nargs="+", choices=AGENTS, default=["sac", "directional"])
+    parser.add_argument("--strategies", nargs="+", choices=STRATEGIES, default=list(STRATEGIES))
+    parser.add_argument("--seeds", type=at_least(0), nargs="+", default=[0, 1, 2, 3, 4])
+    parser.add_argument("--frames", type=at_least(1), default=6000, help="the budget of each run")
+    parser.add_argument("--jobs", type=at_least(1), default=2, help="runs at a time (one per core)")
+    parser.add_argument("overrides", nargs="*", help="Hydra overrides for every run")
+    args = parser.parse_args(argv)
+    args.out.mkdir(parents=True, exist_ok=True)
+    record = {k: v for k, v in vars(args).items() if k != "out"}
+    study_file = args.out / "study.json"
+    if study_file.exists() and json.loads(study_file.read_text()).get("frames") != args.frames:
+        parser.error(f"--frames: {study_file} was made with another budget; use another --out")
+    study_file.write_text(json.dumps(record, indent=1))
+    runs = [(a, s, seed) for a in args.agents for s in args.strategies for seed in args.seeds]
+    t0 = time.perf_counter()
+    with ThreadPoolExecutor(args.jobs) as pool:
+        paths = [run_dir(args.out, *r) for r in runs]
+        codes = list(pool.map(lambda p, r: launch(p, *r, args.frames, args.overrides), paths, runs))
+    failed = [str(p) for p, c in zip(paths, codes) if c != 0]
+    if failed:
+        parser.exit(1, f"failed runs (see their study_run.log): {', '.join(failed)}\n")
+    print(f"{len(runs)} runs in {args.out} ({time.perf_counter() - t0:.0f} s); report: "
+          f"python -m torchrl_residual.report {args.out}")  # fmt: skip
+    return paths
+
+
+if __name__ == "__main__":
+    main()
