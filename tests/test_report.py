@@ -62,8 +62,25 @@ def test_the_report_writes_the_figures_and_the_tables_means(study, tmp_path):
             last20.append(sum(success) / len(success))
         assert rows[strategy]["train_last20"][0] == pytest.approx(statistics.fmean(last20))
     assert rows["nominal"]["train_last20"] is None and rows["nominal"]["seeds"] == 2
+    assert not (tmp_path / "strip_sac.png").exists()  # the toy has no camera: no videos, no strips
+    assert (tmp_path / "promp.png").stat().st_size > 1000  # the ProMP figure of a run
     text = (tmp_path / "results.md").read_text()
     assert "| always | 2 |" in text and "![sac](fig7_sac.png)" in text
+
+
+def test_the_snapshot_strips_come_from_the_runs_videos(study, tmp_path):
+    import torch
+
+    from torchrl_residual.training.logging import RunMedia
+
+    copy = tmp_path / "study"
+    shutil.copytree(study, copy)
+    clip = torch.randint(0, 255, (1, 12, 3, 24, 32), dtype=torch.uint8)  # [1, T, C, H, W]
+    for strategy in ("nominal", "always", "delayed"):  # the first seed of each strategy has a video
+        RunMedia(run_dir(copy, "sac", strategy, 0)).log_video("final_policy", clip)
+    write_report(copy, tmp_path / "out")
+    assert (tmp_path / "out" / "strip_sac.png").stat().st_size > 1000
+    assert "(strip_sac.png)" in (tmp_path / "out" / "results.md").read_text()
 
 
 def test_bad_study_dirs_are_named(study, tmp_path, capsys):

@@ -13,6 +13,9 @@ It writes, per learner:
   dashed line (its deterministic evaluation: it has no training episodes);
 * ``eval_<learner>.png``: the deterministic evaluation over frames (``metrics.csv``), in the same layout;
 * ``fig7_best.png``: the best strategy of each learner (by final eval success) overlaid;
+* ``strip_<learner>.png``: five frames of the first eval start under the nominal and under the learner's
+  best strategy (the paper's Figs. 4 and 5), from the ``final_policy.mp4`` of their first seeds;
+* ``promp.png``: the ProMP figure (the paper's Fig. 3) of the first run that drew one;
 * ``results.md``: one table per learner, mean +- std over seeds of the final and best eval success, the
   training-episode success over the last 20 episodes, steps to success, return and seconds per run.
 
@@ -24,6 +27,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import shutil
 import statistics
 from collections import defaultdict
 from pathlib import Path
@@ -165,12 +169,40 @@ def _figure(strategies: dict[str, list[Run]], path: Path, title: str, window: in
     return path
 
 
+def _frames(video: Path, count: int = 5) -> list[np.ndarray]:
+    import imageio.v2 as imageio
+
+    frames = imageio.mimread(video, memtest=False)
+    return [frames[i] for i in np.linspace(0, len(frames) - 1, count).round().astype(int)]
+
+
+def _strip(rows: dict[str, Path], path: Path) -> Path:
+    """Five evenly spaced frames of each video, one row per name (the paper's Figs. 4 and 5)."""
+    fig, axes = plt.subplots(len(rows), 5, figsize=(12, 2.2 * len(rows)), squeeze=False)
+    for r, (name, video) in enumerate(rows.items()):
+        for c, frame in enumerate(_frames(video)):
+            axes[r, c].imshow(frame)
+            axes[r, c].set_xticks([])
+            axes[r, c].set_yticks([])
+        axes[r, 0].set_ylabel(name, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _first_video(runs: list[Run]) -> Path | None:
+    videos = [r.path / "final_policy.mp4" for r in sorted(runs, key=lambda r: r.summary["seed"])]
+    return next((v for v in videos if v.exists()), None)
+
+
 def _cell(value) -> str:
     return "-" if value is None else f"{value[0]:.2f} +- {value[1]:.2f}"
 
 
 def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dict]]:
     """Figures and ``results.md`` of the study dir ``study`` into ``out``; returns the tables' rows."""
+    study, out = Path(study), Path(out)
     learners = load_runs(study)
     out.mkdir(parents=True, exist_ok=True)
     tables, best = {}, {}
@@ -180,10 +212,19 @@ def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dic
         _figure(strategies, out / f"eval_{agent}.png", f"{agent}: evaluation", window, True)
         rows = tables[agent] = table_rows(strategies)
         learned = [r for r in rows if r["strategy"] != "nominal"]
+        lines_strip = []
         if learned:
             top = max(learned, key=lambda r: r["final"][0])["strategy"]
             best[f"{agent} {top}"] = strategies[top]
-        lines += [f"## {agent}", "", f"![{agent}](fig7_{agent}.png)", "",
+            videos = {
+                "nominal": _first_video(strategies.get("nominal", [])),
+                top: _first_video(strategies[top]),
+            }
+            if all(videos.values()):
+                _strip(videos, out / f"strip_{agent}.png")
+                lines_strip = [f"![{agent}: nominal and {top}](strip_{agent}.png)", ""]
+        lines += [f"## {agent}", "", f"![{agent}](fig7_{agent}.png)", "", f"![{agent}](eval_{agent}.png)", "",
+                  *lines_strip,
                   "| strategy | seeds | final eval success | best | training success, last 20 | eval steps | "
                   "eval return | s / run |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for r in rows:
@@ -193,6 +234,9 @@ def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dic
         lines.append("")
     if best:
         _figure(best, out / "fig7_best.png", "best strategy of each learner", window, False)
+    drawn = sorted(study.rglob("promp.png"))
+    if drawn:
+        shutil.copyfile(drawn[0], out / "promp.png")
     (out / "results.md").write_text("\n".join(lines))
     return tables
 

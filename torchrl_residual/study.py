@@ -7,7 +7,8 @@ Runs go to ``<out>/<agent>/<strategy>/seed<s>`` (Hydra run dirs of ``train.py``)
 a time (one per core, each on one thread). A run with a ``summary.json`` has finished and is not run again,
 so an interrupted study resumes where it stopped. ``<out>/study.json`` records the study's arguments. Extra
 arguments are Hydra overrides for every run (``eval.every_frames=1000``). The per-run budget is
-``--frames``; the nominal (``adaptation=nominal``) only evaluates.
+``--frames``; the nominal (``adaptation=nominal``) only evaluates. The runs of the first seed record the
+final policy's video (the report's snapshot strips).
 """
 
 from __future__ import annotations
@@ -35,13 +36,15 @@ def run_dir(out: Path, agent: str, strategy: str, seed: int) -> Path:
     return Path(out) / agent / strategy / f"seed{seed}"
 
 
-def launch(path: Path, agent: str, strategy: str, seed: int, frames: int, overrides: list[str]) -> int:
-    """One ``train.py`` run into ``path`` (skipped when it has finished before); its exit code."""
+def launch(path: Path, agent: str, strategy: str, seed: int, frames: int, overrides: list[str],
+           video: bool = False) -> int:  # fmt: skip
+    """One ``train.py`` run into ``path`` (skipped when it has finished before); its exit code. ``video``:
+    record the final policy's MP4 (the report's snapshot strips)."""
     if (path / "summary.json").exists():
         return 0
     path.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, str(ROOT / "train.py"), f"agent={agent}", f"adaptation={strategy}", f"seed={seed}",
-           f"total_frames={frames}", "logger=csv", "progress=false", "eval.video=false",
+           f"total_frames={frames}", "logger=csv", "progress=false", f"eval.video={str(video).lower()}",
            f"hydra.run.dir={path}", *overrides]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     with open(path / "study_run.log", "w") as log:
@@ -70,7 +73,11 @@ def main(argv: list[str] | None = None) -> list[Path]:
     t0 = time.perf_counter()
     with ThreadPoolExecutor(args.jobs) as pool:
         paths = [run_dir(args.out, *r) for r in runs]
-        codes = list(pool.map(lambda p, r: launch(p, *r, args.frames, args.overrides), paths, runs))
+        codes = list(
+            pool.map(
+                lambda p, r: launch(p, *r, args.frames, args.overrides, r[2] == args.seeds[0]), paths, runs
+            )
+        )
     failed = [str(p) for p, c in zip(paths, codes) if c != 0]
     if failed:
         parser.exit(1, f"failed runs (see their study_run.log): {', '.join(failed)}\n")
