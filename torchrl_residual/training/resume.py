@@ -2,8 +2,9 @@
 
 A resumed run continues the experiment its checkpoint holds, so it takes the config stored there, not the
 new command line's. The command line may change only :data:`SAFE_KEYS`: the frame budget (to extend a
-run), the evaluation interval, the logger and the progress bar. Any other key it sets to a value the run did
-not have is refused, naming the keys, before anything in the run directory is touched.
+run), the evaluation interval, the logger, the progress bar and the device (to continue on another
+machine). Any other key it sets to a value the run did not have is refused, naming the keys, before
+anything in the run directory is touched.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from .validation import UsageError
 __all__ = ["SAFE_KEYS", "override_keys", "resumed_config"]
 
 #: Dotted keys (and the subtrees under them) a resumed run may change.
-SAFE_KEYS = ("total_frames", "eval.every_frames", "logger", "progress", "resume")
+SAFE_KEYS = ("total_frames", "eval.every_frames", "logger", "progress", "device", "resume")
 
 
 def override_keys(overrides: Iterable[str]) -> list[str]:
