@@ -83,6 +83,33 @@ def test_the_snapshot_strips_come_from_the_runs_videos(study, tmp_path):
     assert "(strip_sac.png)" in (tmp_path / "out" / "results.md").read_text()
 
 
+def test_an_ablation_plots_success_against_the_swept_value_with_the_gates_opening_step(tmp_path):
+    from torchrl_residual.report import write_ablation
+    from torchrl_residual.study import sweep_values
+
+    key, values = sweep_values("adaptation.gate.start_step=2,5")
+    assert (key, values) == ("adaptation.gate.start_step", ["2", "5"])
+    study = tmp_path / "sweep"
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        for value in values:
+            for seed in (0, 1):
+                setting = f"{key}={value}"
+                cfg = compose("config", overrides=[*TOY, "adaptation=delayed", setting, f"seed={seed}"])
+                train(cfg, run_dir(study, "sac", "delayed", seed, setting))
+    tables = write_ablation(study, key, tmp_path / "out")
+    rows = tables["sac/delayed"]
+    assert [r["value"] for r in rows] == [2, 5] and [r["seeds"] for r in rows] == [2, 2]
+    assert [r["gate_open_step"] for r in rows] == [2, 5]  # the delayed gate opens at its start step
+    for row, value in zip(rows, values):
+        dirs = [run_dir(study, "sac", "delayed", s, f"{key}={value}") for s in (0, 1)]
+        finals = [json.loads((d / "summary.json").read_text())["eval/success_rate"] for d in dirs]
+        assert row["final"][0] == pytest.approx(statistics.fmean(finals))
+    assert (tmp_path / "out" / f"ablation_{key}.png").stat().st_size > 1000
+    assert "| sac | delayed | 5 | 2 |" in (tmp_path / "out" / f"ablation_{key}.md").read_text()
+    with pytest.raises(ValueError, match=r"--ablation agent.nothing: .* has no such config key"):
+        write_ablation(study, "agent.nothing", tmp_path / "out")
+
+
 def test_bad_study_dirs_are_named(study, tmp_path, capsys):
     with pytest.raises(ValueError, match=r"no run directories .* below"):
         load_runs(tmp_path)

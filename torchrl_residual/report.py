@@ -16,6 +16,10 @@ It writes, per learner:
 * ``strip_<learner>.png``: five frames of the first eval start under the nominal and under the learner's
   best strategy (the paper's Figs. 4 and 5), from the ``final_policy.mp4`` of their first seeds;
 * ``promp.png``: the ProMP figure (the paper's Fig. 3) of the first run that drew one;
+* with ``--ablation KEY`` (a study made with ``--sweep KEY=...``): ``ablation_<KEY>.png`` and
+  ``ablation_<KEY>.md``, the final eval success and the training success over the last 20 episodes against
+  the value of ``KEY`` in each run's config, per learner and strategy, with the median step at which the gate
+  opened (``eval/gate_open_step``);
 * ``results.md``: one table per learner, mean +- std over seeds of the final and best eval success, the
   training-episode success over the last 20 episodes, steps to success, return and seconds per run.
 
@@ -74,7 +78,7 @@ def _read_csv(path: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
 
 
-def load_runs(study: Path) -> dict[str, dict[str, list[Run]]]:
+def load_runs(study: Path, check_budgets: bool = True) -> dict[str, dict[str, list[Run]]]:
     """``{learner: {strategy: [runs]}}`` of every run dir below ``study``; the nominal under every learner.
 
     Raises:
@@ -93,7 +97,7 @@ def load_runs(study: Path) -> dict[str, dict[str, list[Run]]]:
     for agent, strategies in groups.items():
         for strategy, members in strategies.items():
             budgets = {r.budget for r in members}
-            if len(budgets) > 1 and strategy != "nominal":
+            if check_budgets and len(budgets) > 1 and strategy != "nominal":
                 shown = ", ".join(f"{r.path} ({r.budget})" for r in members)
                 raise ValueError(f"report: {agent} / {strategy} mixes budgets (total_frames): {shown}")
     nominal = [r for s in groups.values() for r in s.pop("nominal", [])]
@@ -196,6 +200,60 @@ def _first_video(runs: list[Run]) -> Path | None:
     return next((v for v in videos if v.exists()), None)
 
 
+def config_value(run: Run, key: str):
+    """The value of the dotted ``key`` in a run's resolved config."""
+    node = run.summary["config"]
+    for part in key.split("."):
+        if not isinstance(node, dict) or part not in node:
+            raise ValueError(f"report: --ablation {key}: {run.path} has no such config key")
+        node = node[part]
+    return node
+
+
+def _ablation_row(value, members: list[Run]) -> dict:
+    last20 = [r.summary.get("train/success_last20") for r in members]
+    opens = [r.summary.get("eval/gate_open_step") for r in members]
+    return {
+        "value": value,
+        "seeds": len(members),
+        "final": _mean_std([r.summary["eval/success_rate"] for r in members]),
+        "train_last20": None if None in last20 else _mean_std(last20),
+        "gate_open_step": None if None in opens else statistics.median(opens),
+    }
+
+
+def write_ablation(study: Path, key: str, out: Path) -> dict[str, list[dict]]:
+    """The ablation over ``key``: per learner and strategy, one row per value (mean +- std over seeds)."""
+    study, out = Path(study), Path(out)
+    learners = load_runs(study, check_budgets=False)
+    out.mkdir(parents=True, exist_ok=True)
+    tables: dict[str, list[dict]] = {}
+    fig, ax = plt.subplots(figsize=(5.5, 3.6))
+    lines = [f"# Ablation over {key} ({study})", "", f"![ablation](ablation_{key}.png)", "",
+             f"| learner | strategy | {key} | seeds | final eval success | training success, last 20 | "
+             "gate opens at step |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for agent, strategies in sorted(learners.items()):
+        for strategy, runs in sorted(strategies.items()):
+            by_value: dict = defaultdict(list)
+            for run in runs:
+                by_value[config_value(run, key)].append(run)
+            rows = tables[f"{agent}/{strategy}"] = [_ablation_row(v, m) for v, m in sorted(by_value.items())]
+            for r in rows:
+                lines.append(f"| {agent} | {strategy} | {r['value']} | {r['seeds']} | {_cell(r['final'])} | "
+                             f"{_cell(r['train_last20'])} | {r['gate_open_step']} |")  # fmt: skip
+            mean, std = np.array([r["final"] for r in rows]).T
+            ax.errorbar([float(r["value"]) for r in rows], mean, yerr=std, marker="o", capsize=3,
+                        label=f"{agent} {strategy}")  # fmt: skip
+    ax.set_xlabel(key)
+    ax.set_ylabel("final eval success")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / f"ablation_{key}.png", dpi=110)
+    plt.close(fig)
+    (out / f"ablation_{key}.md").write_text("\n".join(lines) + "\n")
+    return tables
+
+
 def _cell(value) -> str:
     return "-" if value is None else f"{value[0]:.2f} +- {value[1]:.2f}"
 
@@ -248,8 +306,13 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("study", type=Path, help="a study dir (python -m torchrl_residual.study) or any runs")
     parser.add_argument("--out", type=Path, default=Path("docs/results"))
     parser.add_argument("--window", type=at_least(1), default=10, help="episodes in the running mean")
+    parser.add_argument("--ablation", metavar="KEY", default=None, help="a swept config key (study --sweep)")
     args = parser.parse_args(argv)
     try:
+        if args.ablation is not None:
+            tables = write_ablation(args.study, args.ablation, args.out)
+            print(f"{args.out / f'ablation_{args.ablation}.md'}: {', '.join(tables)}")
+            return tables
         tables = write_report(args.study, args.out, args.window)
     except ValueError as err:
         parser.error(str(err))

@@ -2,6 +2,9 @@
 
     python -m torchrl_residual.study --out runs/study [--agents sac directional] [--frames 6000] [--jobs 2]
     python -m torchrl_residual.report runs/study --out docs/results
+    python -m torchrl_residual.study --out runs/eps --agents directional --strategies variance \
+        --sweep adaptation.gate.eps=0.001,0.002,0.003,0.005          # an ablation: one key, several values
+    python -m torchrl_residual.report runs/eps --ablation adaptation.gate.eps --out docs/results
 
 Runs go to ``<out>/<agent>/<strategy>/seed<s>`` (Hydra run dirs of ``train.py``), ``--jobs`` processes at
 a time (one per core, each on one thread). A run with a ``summary.json`` has finished and is not run again,
@@ -32,8 +35,18 @@ STRATEGIES = ("nominal", "always", "variance", "distance", "time", "delayed")
 AGENTS = ("sac", "directional", "sac_directional")
 
 
-def run_dir(out: Path, agent: str, strategy: str, seed: int) -> Path:
-    return Path(out) / agent / strategy / f"seed{seed}"
+def run_dir(out: Path, agent: str, strategy: str, seed: int, setting: str | None = None) -> Path:
+    """``<out>/<agent>/<strategy>[/<key>=<value>]/seed<seed>``."""
+    base = Path(out) / agent / strategy
+    return (base if setting is None else base / setting) / f"seed{seed}"
+
+
+def sweep_values(text: str) -> tuple[str, list[str]]:
+    """``KEY=V1,V2,...`` -> ``(KEY, [V1, V2, ...])`` (an argparse type)."""
+    key, _, values = text.partition("=")
+    if not key or not values.strip(", "):
+        raise argparse.ArgumentTypeError(f"expected KEY=V1,V2,..., got {text!r}")
+    return key, [v for v in values.split(",") if v]
 
 
 def launch(path: Path, agent: str, strategy: str, seed: int, frames: int, overrides: list[str],
@@ -61,23 +74,31 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--seeds", type=at_least(0), nargs="+", default=[0, 1, 2, 3, 4])
     parser.add_argument("--frames", type=at_least(1), default=6000, help="the budget of each run")
     parser.add_argument("--jobs", type=at_least(1), default=2, help="runs at a time (one per core)")
+    parser.add_argument("--sweep", type=sweep_values, default=None, metavar="KEY=V1,V2",
+                        help="an ablation: every run once per value of one config key")  # fmt: skip
     parser.add_argument("overrides", nargs="*", help="Hydra overrides for every run")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     record = {k: v for k, v in vars(args).items() if k != "out"}
+    settings = [None] if args.sweep is None else [f"{args.sweep[0]}={v}" for v in args.sweep[1]]
     study_file = args.out / "study.json"
     if study_file.exists() and json.loads(study_file.read_text()).get("frames") != args.frames:
         parser.error(f"--frames: {study_file} was made with another budget; use another --out")
     study_file.write_text(json.dumps(record, indent=1))
-    runs = [(a, s, seed) for a in args.agents for s in args.strategies for seed in args.seeds]
+    runs = [
+        (a, s, seed, x) for a in args.agents for s in args.strategies for x in settings for seed in args.seeds
+    ]
     t0 = time.perf_counter()
+
+    def one(run) -> int:
+        agent, strategy, seed, setting = run
+        overrides = [*args.overrides, *([setting] if setting else [])]
+        path = run_dir(args.out, agent, strategy, seed, setting)
+        return launch(path, agent, strategy, seed, args.frames, overrides, video=seed == args.seeds[0])
+
+    paths = [run_dir(args.out, a, s, seed, x) for a, s, seed, x in runs]
     with ThreadPoolExecutor(args.jobs) as pool:
-        paths = [run_dir(args.out, *r) for r in runs]
-        codes = list(
-            pool.map(
-                lambda p, r: launch(p, *r, args.frames, args.overrides, r[2] == args.seeds[0]), paths, runs
-            )
-        )
+        codes = list(pool.map(one, runs))
     failed = [str(p) for p, c in zip(paths, codes) if c != 0]
     if failed:
         parser.exit(1, f"failed runs (see their study_run.log): {', '.join(failed)}\n")

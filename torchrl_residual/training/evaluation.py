@@ -60,6 +60,10 @@ def episode_metrics(rollout: TensorDictBase, limit: int) -> dict[str, float]:
     steps = int(terminated.float().argmax()) + 1 if success else limit
     ret = float(rollout.get(("next", "reward")).sum())
     out = {"success": float(success), "steps_to_success": float(steps), "return": ret}
+    beta = rollout.get("beta", None)
+    if beta is not None:  # the first step at which the gate lets the residual act (None: never)
+        opened = (beta.reshape(-1) > 0).nonzero()
+        out["gate_open_step"] = int(opened[0]) if opened.numel() else None
     final = rollout.get(("next", "interest_pose"), None)
     if final is not None:  # the interest object's last pose in T [7], for failure analysis
         out["final_interest_pose"] = final.reshape(-1, final.shape[-1])[-1].tolist()

@@ -138,6 +138,12 @@ def _record_video(cfg: TrainConfig, nominal: NominalModel, policy, media: RunMed
         env.close(raise_if_closed=False)
 
 
+def _median_open_step(episodes: list[dict]) -> float | None:
+    """The median over the final evaluation's episodes of the step at which the gate opened."""
+    steps = [e["gate_open_step"] for e in episodes if e.get("gate_open_step") is not None]
+    return float(np.median(steps)) if steps else None
+
+
 def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dict, nominal, policy, eval_env,
             extra: dict, media: RunMedia) -> dict:  # fmt: skip
     """The run's figures, video and ``summary.json``; figures and video also go to the logger's run."""
@@ -164,6 +170,7 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
         **{k: final[k] for k in EVAL_KEYS},
         "eval/episodes": cfg.eval.episodes,
         "best/success_rate": max(history.series("eval/success_rate")[1], default=final["eval/success_rate"]),
+        "eval/gate_open_step": _median_open_step(final.get("episodes", [])),
         **extra,
         "adaptation": cfg.adaptation.name,
         "agent": cfg.agent.name,
