@@ -3,4 +3,4 @@ name: variance
 learn: true
 gate:
   _target_: torchrl_residual.transforms.VarianceGate
-  eps: 0.002                # metres; default demos: min std <= 2 mm from step ~42 of 80 (5 mm also opens at 5-15)
+  eps: 0.002                # metres; default demos: min std <= 2 mm from step 39 of 80 (5 mm also opens at 5-15)
