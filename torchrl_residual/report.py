@@ -100,7 +100,13 @@ def load_runs(study: Path, check_budgets: bool = True) -> dict[str, dict[str, li
             if check_budgets and len(budgets) > 1 and strategy != "nominal":
                 shown = ", ".join(f"{r.path} ({r.budget})" for r in members)
                 raise ValueError(f"report: {agent} / {strategy} mixes budgets (total_frames): {shown}")
-    nominal = [r for s in groups.values() for r in s.pop("nominal", [])]
+    nominal_by_seed: dict[
+        int, Run
+    ] = {}  # the nominal learns nothing: one run per seed, whichever agent ran it
+    for strategies in groups.values():
+        for run in strategies.pop("nominal", []):
+            nominal_by_seed.setdefault(run.summary["seed"], run)
+    nominal = [nominal_by_seed[s] for s in sorted(nominal_by_seed)]
     learners = {a: dict(s) for a, s in groups.items() if s}
     for strategies in learners.values():
         if nominal:
