@@ -112,7 +112,6 @@ def _custom_env(cfg: TrainConfig, seed: int):
 
     e = cfg.env
     base = instantiate(e.make)
-    base.set_seed(seed)
     nominal = NominalPolicy(instantiate(e.nominal), out_key=e.nominal_key)
     env = make_residual_env(
         base,

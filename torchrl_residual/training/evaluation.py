@@ -75,8 +75,6 @@ def evaluate(
     policy: Callable,
     episodes: int,
     seed: int,
-    *,
-    on_step: Callable[[EnvBase, TensorDictBase], None] | None = None,
 ) -> dict[str, float]:
     """Run ``episodes`` deterministic episodes from the starts fixed by ``seed``; averaged metrics.
 
@@ -85,7 +83,6 @@ def evaluate(
         policy: the actor (or :func:`zero_residual_policy`).
         episodes: number of episodes, >= 1.
         seed: the eval seed; the env is re-seeded with it first, so the starts are the same at every call.
-        on_step: called as ``on_step(env, td)`` after every step (e.g. to render a video frame).
 
     Returns:
         ``{"eval/success_rate", "eval/steps_to_success", "eval/return"}`` and the per-episode lists under
@@ -98,7 +95,7 @@ def evaluate(
     per_episode = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
-            rollout = env.rollout(limit, policy, break_when_any_done=True, callback=on_step)
+            rollout = env.rollout(limit, policy, break_when_any_done=True)
             per_episode.append(episode_metrics(rollout, limit))
     n = len(per_episode)
     return {

@@ -242,8 +242,9 @@ class RunMedia:
         self.run_dir, self.logger, self.fps = Path(run_dir), logger, fps
 
     def _wandb(self):
-        experiment = getattr(self.logger, "experiment", None)
-        return experiment if type(self.logger).__name__ == "WandbLogger" else None
+        from torchrl.record.loggers import WandbLogger  # does not import wandb itself
+
+        return self.logger.experiment if isinstance(self.logger, WandbLogger) else None
 
     def log_video(self, name: str, video, step: int | None = None, **kwargs) -> Path:
         """Write ``video`` ``[1, T, C, H, W]`` to ``<run_dir>/<name>.mp4`` and log that file."""
