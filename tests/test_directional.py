@@ -280,6 +280,8 @@ def test_resume_continues_the_learner_and_its_targets(tmp_path):
         ("agent.target.lead=-1", "agent.target.lead"),
         ("agent.target.reference=goal", "agent.target.reference"),
         ("agent.target.keep_episodes=0", "agent.target.keep_episodes"),
+        ("agent.target.interest_offset=yes", "agent.target.interest_offset"),
+        ("agent.target.descent=fast", "agent.target.descent"),
         ("agent.noise=-0.1", "agent.noise"),
         ("agent.hidden=[]", "agent.hidden"),
         ("agent.lr=0", "agent.lr"),
@@ -297,3 +299,59 @@ def test_sac_directional_config_extends_the_papers_sac():
     assert cfg.residual.obs_position_scale == [0.002, 0.002, 0.01]  # the lateral axes in 2 mm units
     with pytest.raises(ValueError, match=r"^agent\.weight:"):
         validate_config(_cfg("agent=sac_directional", "agent.weight=-1"))
+
+
+def test_the_offset_fit_recovers_a_grasp_error_from_the_papers_reward():
+    from torchrl_residual.envs.task import pose_reward
+    from torchrl_residual.geometry import pose_compose
+    from torchrl_residual.training.offset import fit_interest_offset, offset_pose
+
+    torch.manual_seed(0)
+    goal = _pose([0, 0, 0]).double()
+    N = 200  # poses around the goal: millimetres and a few degrees off, as near an insertion
+    observed = torch.cat(
+        [torch.randn(N, 3) * 0.005, axis_angle_to_quat(torch.randn(N, 3) * 0.03)], -1
+    ).double()
+    truth = torch.tensor([0.001, -0.0005, 0.0, 0.0, 0.0, math.radians(1.0)], dtype=torch.float64)
+    true_pose = pose_compose(observed, offset_pose(truth).expand(N, 7))
+
+    def reward_model(pose):
+        return pose_reward(pose, goal, 100.0, 50.0)
+
+    v, rms = fit_interest_offset(observed, reward_model(true_pose), reward_model)
+    torch.testing.assert_close(v, truth, atol=1e-6, rtol=0)  # 1 micrometre, 6e-5 degrees
+    assert rms < 1e-6
+    # a reward that does not depend on the pose leaves the estimate where it started
+    flat, _ = fit_interest_offset(observed, torch.zeros(N, dtype=torch.float64), lambda p: p[..., 0] * 0)
+    assert torch.equal(flat, torch.zeros(6, dtype=torch.float64))
+    with pytest.raises(ValueError, match="^observed, reward:"):
+        fit_interest_offset(observed[:, :3], torch.zeros(N), reward_model)
+
+
+GRASP_ERROR = "+env.config.interest_offset=[0.004,-0.004,0.0,1.0,0.0,0.0,0.0]"
+
+
+@pytest.mark.parametrize("estimate", ["none", "from_reward"])
+def test_learns_an_unobserved_grasp_error_only_from_the_reward(tmp_path, estimate):
+    # The toy's observed interest pose is 5.7 mm from the one it rewards and terminates on (tolerance
+    # 3 mm): the error the targets see is zero at a miss, unless the offset is fit to the rewards.
+    cfg = _cfg("agent=directional", *TOY[:1], *TOY[2:], GRASP_ERROR, "total_frames=300",
+               f"agent.target.interest_offset={estimate}")  # fmt: skip
+    summary = train(cfg, tmp_path)
+    rows = _rows(tmp_path / "metrics.csv")
+    assert float(rows[0]["eval/success_rate"]) == 0.0
+    if estimate == "none":
+        assert summary["eval/success_rate"] == 0.0 and "train/offset_x_mm" not in rows[-1]
+    else:
+        assert summary["eval/success_rate"] >= 0.8
+        assert abs(float(rows[-1]["train/offset_x_mm"]) - 4.0) < 0.1
+        assert abs(float(rows[-1]["train/offset_y_mm"]) + 4.0) < 0.1
+
+
+def test_the_offset_needs_the_envs_reward_model_and_the_interest_reference():
+    with pytest.raises(ValueError, match="^agent.target.interest_offset:"):
+        DirectionalTargets(TargetConfig(interest_offset="from_reward"), MAX_DELTA, _pose([0, 0, 0]),
+                           _pose([0, 0, 0]))  # fmt: skip
+    with pytest.raises(ValueError, match=r"^agent\.target\.interest_offset:"):
+        validate_config(_cfg("agent=directional", "agent.target.interest_offset=from_reward",
+                             "agent.target.reference=ee_goal"))  # fmt: skip

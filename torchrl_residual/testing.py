@@ -70,6 +70,9 @@ class PoseLagEnv(EnvBase):
         bias: a constant offset (m, ``[3]``) of the position the end-effector settles at from the commanded
             one, ``p <- p + lag (p_des + bias - p)``: a systematic tracking error (like a steady pull on a
             compliant arm) that the nominal does not know about and a residual can correct.
+        interest_offset: the interest object's true pose in the observed interest frame ``[7]`` (a grasp
+            error; identity by default): reward and termination use ``interest_pose o interest_offset``,
+            which no observation shows.
         dtype: float dtype of the observations and action (float64 to exercise ``DoubleToFloat``).
     """
 
@@ -86,6 +89,7 @@ class PoseLagEnv(EnvBase):
         goal_tolerance: float = 0.0,
         workspace: float = 0.5,
         bias: Sequence[float] = (0.0, 0.0, 0.0),
+        interest_offset: torch.Tensor | Sequence[float] | None = None,
         dtype: torch.dtype = torch.float32,
         seed: int | None = 0,
     ):
@@ -102,6 +106,12 @@ class PoseLagEnv(EnvBase):
         self.register_buffer("start_low", torch.as_tensor(start_low, dtype=dtype))
         self.register_buffer("start_high", torch.as_tensor(start_high, dtype=dtype))
         self.register_buffer("bias", torch.as_tensor(bias, dtype=dtype).reshape(3))
+        identity = torch.tensor([0.0, 0, 0, 1, 0, 0, 0])
+        offset = identity if interest_offset is None else torch.as_tensor(interest_offset)
+        if offset.shape != (7,):
+            raise ValueError(f"PoseLagEnv: interest_offset must be a pose [7], got {tuple(offset.shape)}")
+        check_unit_quat(offset[3:], "PoseLagEnv: interest_offset")
+        self.register_buffer("interest_offset", offset.to(dtype))
         self.lag, self.goal_tolerance, self.dtype_ = lag, goal_tolerance, dtype
         self._make_specs(workspace, dtype)
         self.rng = torch.Generator()
@@ -121,6 +131,10 @@ class PoseLagEnv(EnvBase):
 
     def _interest(self, ee_pose: torch.Tensor) -> torch.Tensor:
         return pose_compose(ee_pose, pose_invert(self.grasp).expand_as(ee_pose))  # X_TI = X_TE X_IE^-1
+
+    def interest_reward(self, interest_pose: torch.Tensor) -> torch.Tensor:
+        """The reward ``[*B]`` of true interest poses ``[*B, 7]``: minus the distance to the origin."""
+        return -interest_pose[..., :3].norm(dim=-1)
 
     def _reset(self, tensordict: TensorDictBase | None) -> TensorDictBase:
         B = self.batch_size
@@ -147,7 +161,8 @@ class PoseLagEnv(EnvBase):
         ee_pose = torch.cat([pos, quat], -1)
         interest = self._interest(ee_pose)
         step_count = tensordict.get("step_count") + 1
-        dist = interest[..., :3].norm(dim=-1, keepdim=True)  # [*B, 1]
+        reward = self.interest_reward(pose_compose(interest, self.interest_offset.expand_as(interest)))
+        dist = -reward.unsqueeze(-1)  # [*B, 1]
         terminated = dist < self.goal_tolerance
         truncated = step_count >= self.horizon
         return TensorDict(

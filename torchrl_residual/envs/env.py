@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 from torchrl_residual.demos import GOAL_POSE, StartRegion
 from torchrl_residual.envs.config import UbongoEnvConfig
 from torchrl_residual.envs.environment import UbongoEnvironment
-from torchrl_residual.envs.task import UbongoInsertion
+from torchrl_residual.envs.task import UbongoInsertion, pose_reward
 
 __all__ = ["UbongoEnv", "make_env", "DEFAULT_RENDER_KWARGS"]
 
@@ -127,6 +127,13 @@ class UbongoEnv(EnvBase):
     @property
     def goal_pose(self) -> torch.Tensor:
         return GOAL_POSE.to(dtype=torch.float32, device=self.device)
+
+    def interest_reward(self, interest_pose: torch.Tensor) -> torch.Tensor:
+        """The reward ``[*B]`` of true interest poses ``[*B, 7]`` in T: the task's
+        :func:`~torchrl_residual.envs.task.pose_reward` with this env's weights, for learners that estimate
+        what the observations do not show (:func:`~torchrl_residual.training.offset.fit_interest_offset`)."""
+        goal = GOAL_POSE.to(dtype=interest_pose.dtype, device=interest_pose.device)
+        return pose_reward(interest_pose, goal, self.config.reward.w_p, self.config.reward.w_q)
 
     @property
     def start_region(self) -> StartRegion:

@@ -38,6 +38,7 @@ from torchrl.modules import MLP, AdditiveGaussianModule
 
 from torchrl_residual.geometry import (
     axis_angle_to_quat,
+    pose_compose,
     quat_difference,
     quat_multiply,
     quat_normalize,
@@ -45,6 +46,7 @@ from torchrl_residual.geometry import (
 )
 
 from .config import DirectionalConfig, TargetConfig
+from .offset import fit_interest_offset, offset_pose
 
 __all__ = ["pose_error", "directional_target", "DirectionalTargets", "DirectionalLearner"]
 
@@ -57,6 +59,8 @@ _EPISODE_KEYS = (
     *_POSES,
     *(("next", k) for k in (*_POSES, "env_action", "done")),
 )
+#: What the interest object's offset is estimated from (``interest_offset="from_reward"``).
+_REWARD_KEYS = (("next", "reward"),)
 
 
 def pose_error(reference: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
@@ -121,20 +125,38 @@ class DirectionalTargets:
 
     :meth:`add` takes the collector's batches ``[T]`` (one env) as they come; steps of an unfinished episode
     wait until it ends. Each finished episode contributes its gated steps as ``observation``, ``target``
-    and ``weight``. The state (for checkpoints) holds the finished episodes only: a resumed run starts a
-    new episode.
+    and ``weight``. With ``cfg.interest_offset = "from_reward"`` the interest object's unobserved offset is
+    refit to the rewards of the kept episodes after each finished one
+    (:func:`~torchrl_residual.training.offset.fit_interest_offset`) and every kept episode's targets are
+    recomputed with it. The state (for checkpoints) holds the finished episodes only: a resumed run starts
+    a new episode.
 
     Args:
-        cfg: the target's reference, lead, gains and memory.
+        cfg: the target's reference, lead, gains, memory and offset estimate.
         max_delta: the residual range per axis ``[6]``.
         goal: the interest object's goal pose in T ``[7]`` (``reference="interest_goal"``).
         ee_goal: the end-effector's goal pose ``[7]`` (``reference="ee_goal"``).
+        reward_model: the env's reward of true interest poses ``[N, 7] -> [N]`` (its ``interest_reward``),
+            needed by ``interest_offset="from_reward"``.
     """
 
-    def __init__(self, cfg: TargetConfig, max_delta: torch.Tensor, goal: torch.Tensor, ee_goal: torch.Tensor):
+    def __init__(
+        self, cfg: TargetConfig, max_delta: torch.Tensor, goal: torch.Tensor, ee_goal: torch.Tensor,
+        reward_model=None,
+    ):  # fmt: skip
         self.cfg, self.max_delta, self.goal, self.ee_goal = cfg, max_delta, goal, ee_goal
         self.gain = cfg.gain / torch.tensor(cfg.response)  # [6], G = L J_d^-1
+        self.estimate_offset = cfg.interest_offset == "from_reward"
+        if self.estimate_offset and reward_model is None:
+            raise ValueError(
+                "agent.target.interest_offset: 'from_reward' needs the env's reward of the interest pose "
+                "(an interest_reward method, as UbongoEnv and PoseLagEnv have); use 'none'"
+            )
+        self.reward_model = reward_model
+        self.offset = torch.zeros(6)  # (delta_p, delta_nu): the true interest pose is interest_pose o offset
+        self.offset_rms = float("nan")  # the reward residual of the last fit
         self.episodes: collections.deque[TensorDictBase] = collections.deque(maxlen=cfg.keep_episodes)
+        self.raw: collections.deque[TensorDictBase] = collections.deque(maxlen=cfg.keep_episodes)
         self.open: TensorDictBase | None = None  # the steps of the episode still running
         self.stored: TensorDictBase | None = None  # the episodes' targets in one batch, for sampling
 
@@ -146,7 +168,12 @@ class DirectionalTargets:
 
         if self.cfg.reference == "interest_goal":
             interest = poses("interest_pose")
+            if self.estimate_offset:  # the estimated true pose of the interest object
+                offset = offset_pose(self.offset).to(interest.dtype)
+                interest = pose_compose(interest, offset.expand_as(interest))
             error = pose_error(self.goal.expand_as(interest), interest)
+            if self.cfg.descent == "nominal":  # z: the lag behind the nominal's descent, not the goal
+                error[:, 2] = poses("nominal_pose")[:, 2] - poses("ee_pose")[:, 2]
         elif self.cfg.reference == "ee_goal":
             ee = poses("ee_pose")
             error = pose_error(self.ee_goal.expand_as(ee), ee)
@@ -173,17 +200,36 @@ class DirectionalTargets:
             batch_size=[int(gated.sum())],
         )
 
+    def fit_offset(self) -> None:
+        """Refit the offset to the rewards of the kept episodes, then recompute their targets."""
+        steps = torch.cat(list(self.raw))
+        stable = ~steps.get(("next", "unstable"), torch.zeros(steps.shape[0], 1, dtype=torch.bool))
+        stable = stable.reshape(-1)  # [N]: an unstable step's reward is not the pose's
+        observed = steps["next", "interest_pose"][stable]  # [N, 7]
+        reward = steps["next", "reward"].reshape(-1)[stable]  # [N]
+        self.offset, self.offset_rms = fit_interest_offset(observed, reward, self.reward_model, self.offset)
+        self.offset = self.offset.float()
+        self.episodes = collections.deque(
+            (self.episode_targets(e) for e in self.raw), maxlen=self.cfg.keep_episodes
+        )
+
     def add(self, data: TensorDictBase) -> int:
         """Split ``data [T]`` at its episode ends, store each finished episode's targets; returns how many."""
-        data = data.select(*_EPISODE_KEYS)
+        keys = _EPISODE_KEYS + (_REWARD_KEYS if self.estimate_offset else ())
+        data = data.select(*keys).update(data.select(("next", "unstable"), strict=False))
         steps = data if self.open is None else torch.cat([self.open, data])
         ends = steps["next", "done"].reshape(-1).nonzero().reshape(-1).tolist()
         start = 0
         for end in ends:
-            self.episodes.append(self.episode_targets(steps[start : end + 1]))
+            episode = steps[start : end + 1]
+            if self.estimate_offset:
+                self.raw.append(episode)
+            self.episodes.append(self.episode_targets(episode))
             start = end + 1
         self.open = steps[start:] if start < steps.shape[0] else None
         if ends:
+            if self.estimate_offset:
+                self.fit_offset()
             self.stored = torch.cat(list(self.episodes))
         return len(ends)
 
@@ -191,14 +237,26 @@ class DirectionalTargets:
         """A uniform batch of stored targets (from torch's global generator)."""
         return self.stored[torch.randint(0, self.stored.shape[0], (batch_size,))]
 
+    def metrics(self) -> dict[str, float]:
+        """The offset estimate (millimetres, degrees) and its fit's reward residual, when estimated."""
+        if not self.estimate_offset:
+            return {}
+        p, nu = self.offset[:3] * 1000.0, self.offset[3:] * (180.0 / torch.pi)
+        out = {f"offset_{axis}_mm": float(v) for axis, v in zip("xyz", p)}
+        out.update({f"offset_r{axis}_deg": float(v) for axis, v in zip("xyz", nu)})
+        out["offset_fit_rms"] = self.offset_rms
+        return out
+
     def __len__(self) -> int:
         return 0 if self.stored is None else self.stored.shape[0]
 
     def state_dict(self) -> dict:
-        return {"episodes": list(self.episodes)}
+        return {"episodes": list(self.episodes), "raw": list(self.raw), "offset": self.offset.clone()}
 
     def load_state_dict(self, state: dict) -> None:
         self.episodes = collections.deque(state["episodes"], maxlen=self.cfg.keep_episodes)
+        self.raw = collections.deque(state.get("raw", []), maxlen=self.cfg.keep_episodes)
+        self.offset = state.get("offset", torch.zeros(6)).float()
         self.open = None
         self.stored = torch.cat(list(self.episodes)) if self.episodes else None
 
@@ -232,13 +290,14 @@ class DirectionalLearner:
         goal, ee_goal: the interest object's and the end-effector's goal poses ``[7]``.
         device: where the policy and its regression live (the targets are kept on the CPU and each sampled
             batch is moved here).
+        reward_model: the env's reward of true interest poses (:class:`DirectionalTargets`).
     """
 
     init_random_frames = 0
 
     def __init__(
         self, cfg: DirectionalConfig, obs_dim: int, action_spec: TensorSpec, max_delta, goal, ee_goal,
-        device: torch.device | str = "cpu",
+        device: torch.device | str = "cpu", reward_model=None,
     ):  # fmt: skip
         self.cfg, self.device = cfg, torch.device(device)
         act_dim = action_spec.shape[-1]
@@ -254,7 +313,7 @@ class DirectionalLearner:
         self.eval_policy = copy.deepcopy(self.actor) if cfg.average < 1.0 else self.actor  # the average
         self.policy = TensorDictSequential(self.eval_policy, noise)  # the average explores, pi is refit
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal)
+        self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal, reward_model)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Store the targets of the episodes ``data [T]`` finishes, then regress once per finished episode."""
@@ -272,7 +331,11 @@ class DirectionalLearner:
             with torch.no_grad():
                 for averaged, live in zip(self.eval_policy.parameters(), self.actor.parameters()):
                     averaged.lerp_(live, 1.0 - (1.0 - self.cfg.average) ** finished)
-        return {"loss_directional": loss.item(), "stored_targets": float(len(self.targets))}
+        return {
+            "loss_directional": loss.item(),
+            "stored_targets": float(len(self.targets)),
+            **self.targets.metrics(),
+        }
 
     def state_dict(self, keep_replay: bool = True) -> dict:
         return {

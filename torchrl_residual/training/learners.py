@@ -47,9 +47,15 @@ def make_learner(cfg: TrainConfig, env: EnvBase) -> Learner:
     if cfg.agent.name == "sac":
         return SACLearner(cfg.agent, obs_dim, action_spec, device)
     res, max_delta = cfg.residual, residual_range(cfg.residual)
-    goal, ee_goal, _ = goal_frames(innermost_env(env), res.obs_position_scale, res.obs_orientation_scale)
+    base = innermost_env(env)
+    goal, ee_goal, _ = goal_frames(base, res.obs_position_scale, res.obs_orientation_scale)
+    reward_model = getattr(base, "interest_reward", None)  # the reward of a true interest pose
     if cfg.agent.name == "directional":
-        return DirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device)
+        return DirectionalLearner(
+            cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device, reward_model
+        )
     if cfg.agent.name == "sac_directional":
-        return SACDirectionalLearner(cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device)
+        return SACDirectionalLearner(
+            cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device, reward_model
+        )
     raise ValueError(f"agent.name: no learner {cfg.agent.name!r}")
