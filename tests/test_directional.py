@@ -114,9 +114,8 @@ def test_the_error_is_the_interest_objects_to_its_goal_or_the_end_effectors():
     goal, ee_goal = _pose([0, 0, 0]), _pose([0, 0, 0.08])
 
     def error(reference):
-        return DirectionalTargets(TargetConfig(reference=reference), MAX_DELTA, goal, ee_goal).episode_error(
-            episode
-        )
+        cfg = TargetConfig(reference=reference, interest_offset="none")
+        return DirectionalTargets(cfg, MAX_DELTA, goal, ee_goal).episode_error(episode)
 
     torch.testing.assert_close(
         error("interest_goal")[:, :3], torch.tensor([[-0.003, 0, -0.02], [-0.001, 0, -0.01]])
@@ -128,13 +127,25 @@ def test_the_error_is_the_interest_objects_to_its_goal_or_the_end_effectors():
         error("ee_nominal")[:, :3], torch.tensor([[-0.003, 0, -0.02], [-0.001, 0, -0.02]])
     )
     store = DirectionalTargets(
-        TargetConfig(gain=0.5, response=[0.25, 0.5, 1, 1, 1, 1]), MAX_DELTA, goal, ee_goal
+        TargetConfig(gain=0.5, response=[0.25, 0.5, 1, 1, 1, 1], interest_offset="none"),
+        MAX_DELTA,
+        goal,
+        ee_goal,
     )
     torch.testing.assert_close(store.gain, torch.tensor([2.0, 1.0, 0.5, 0.5, 0.5, 0.5]))  # G = L / response
+    # with an estimated offset the error is the corrected pose's: 1 mm further along x, yawed 90 degrees
+    store = DirectionalTargets(
+        TargetConfig(), MAX_DELTA, goal, ee_goal, reward_model=lambda pose: pose[..., 0]
+    )
+    store.offset = torch.tensor([0.001, 0.0, 0.0, 0.0, 0.0, math.pi / 2])
+    corrected = store.episode_error(episode)
+    torch.testing.assert_close(corrected[:, :3], torch.tensor([[-0.004, 0, -0.02], [-0.002, 0, -0.01]]))
+    torch.testing.assert_close(corrected[:, 3:], torch.tensor([[0, 0, -math.pi / 2]] * 2))
 
 
 def test_targets_are_stored_per_finished_episode_across_collector_batches():
-    store = DirectionalTargets(TargetConfig(keep_episodes=2), MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1]))
+    cfg = TargetConfig(keep_episodes=2, interest_offset="none")
+    store = DirectionalTargets(cfg, MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1]))
 
     def batch(T, done_at):
         done = torch.zeros(T, 1, dtype=torch.bool)
@@ -165,16 +176,15 @@ def test_targets_are_stored_per_finished_episode_across_collector_batches():
     assert [e.shape[0] for e in store.episodes] == [8, 2] and store.open is None
     store.add(batch(3, [2]))
     assert [e.shape[0] for e in store.episodes] == [2, 3]  # keep_episodes = 2: the oldest left
-    restored = DirectionalTargets(
-        TargetConfig(keep_episodes=2), MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1])
-    )
+    restored = DirectionalTargets(cfg, MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1]))
     restored.load_state_dict(store.state_dict())
     assert len(restored) == 5 and restored.sample(4).shape == (4,)
 
 
 def test_sac_actor_term_pulls_the_mean_towards_the_targets():
     torch.manual_seed(0)
-    cfg = SACDirectionalConfig(weight=100.0, batch_size=32, init_random_frames=0, buffer_size=1000)
+    cfg = SACDirectionalConfig(weight=100.0, batch_size=32, init_random_frames=0, buffer_size=1000,
+                               target=TargetConfig(interest_offset="none"))  # fmt: skip
     spec, goal = Bounded(-1.0, 1.0, shape=(6,)), _pose([0, 0, 0])
     learner = SACDirectionalLearner(cfg, 3, spec, MAX_DELTA, goal, goal)
     obs = torch.randn(64, 3)
@@ -281,7 +291,6 @@ def test_resume_continues_the_learner_and_its_targets(tmp_path):
         ("agent.target.reference=goal", "agent.target.reference"),
         ("agent.target.keep_episodes=0", "agent.target.keep_episodes"),
         ("agent.target.interest_offset=yes", "agent.target.interest_offset"),
-        ("agent.target.descent=fast", "agent.target.descent"),
         ("agent.noise=-0.1", "agent.noise"),
         ("agent.hidden=[]", "agent.hidden"),
         ("agent.lr=0", "agent.lr"),

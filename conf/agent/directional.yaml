@@ -15,8 +15,7 @@ agent:
     gain: 1.0               # L: G = L / response, a full Newton step through the measured response
     response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]  # pose change 5 steps after a set-point step, per axis
     keep_episodes: 60
-    interest_offset: none   # from_reward: fit the interest object's unobserved offset (a grasp error) to the rewards
-    descent: goal           # the z error: to the goal | nominal (the ProMP's descent timing)
+    interest_offset: from_reward  # fit the interest object's unobserved offset (a grasp error) to the rewards | none
 
 # the lateral position in units of 2 mm: a few-mm lateral offset decides the insertion, and in cm it is an
 # input difference the policy does not resolve

@@ -14,8 +14,7 @@ agent:
     gain: 1.0
     response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]
     keep_episodes: 60
-    interest_offset: none   # from_reward: fit the interest object's unobserved offset (a grasp error) to the rewards
-    descent: goal           # the z error: to the goal | nominal (the ProMP's descent timing)
+    interest_offset: from_reward  # fit the interest object's unobserved offset (a grasp error) to the rewards | none
 
 residual:
   obs_position_scale: [0.002, 0.002, 0.01]

@@ -245,9 +245,7 @@ class TargetConfig:
     response: list[float] = field(default_factory=lambda: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17])
     keep_episodes: int = bounded(60, ge=1)  # the targets of the last N episodes are regressed on
     # from_reward: the interest object's unobserved offset (a grasp error) fit to the rewards | none
-    interest_offset: str = one_of("none", ("from_reward", "none"))
-    # the z error (interest_goal): to the goal | to the nominal's z (the demonstrations' descent timing)
-    descent: str = one_of("goal", ("goal", "nominal"))
+    interest_offset: str = one_of("from_reward", ("from_reward", "none"))
 
     def check(self) -> list[tuple[str, str]]:
         if len(self.response) != 6 or not all(r > 0 for r in self.response):

@@ -172,8 +172,6 @@ class DirectionalTargets:
                 offset = offset_pose(self.offset).to(interest.dtype)
                 interest = pose_compose(interest, offset.expand_as(interest))
             error = pose_error(self.goal.expand_as(interest), interest)
-            if self.cfg.descent == "nominal":  # z: the lag behind the nominal's descent, not the goal
-                error[:, 2] = poses("nominal_pose")[:, 2] - poses("ee_pose")[:, 2]
         elif self.cfg.reference == "ee_goal":
             ee = poses("ee_pose")
             error = pose_error(self.ee_goal.expand_as(ee), ee)
