@@ -364,3 +364,43 @@ def test_the_offset_needs_the_envs_reward_model_and_the_interest_reference():
     with pytest.raises(ValueError, match=r"^agent\.target\.interest_offset:"):
         validate_config(_cfg("agent=directional", "agent.target.interest_offset=from_reward",
                              "agent.target.reference=ee_goal"))  # fmt: skip
+
+
+def test_the_store_fits_the_offset_to_its_episodes_rewards_and_skips_unstable_steps():
+    from torchrl_residual.geometry import pose_compose
+    from torchrl_residual.training.offset import offset_pose
+
+    torch.manual_seed(1)
+    T = 30
+    truth = torch.tensor([0.002, 0.001, -0.001, 0.0, 0.0, 0.0])
+
+    def reward_model(pose):  # the paper's position term: its signs flip around the goal
+        return -100.0 * pose[..., :3].abs().sum(-1)
+
+    interest = torch.cat([torch.randn(T, 3) * 0.004, IDENTITY_Q.expand(T, 4)], -1)  # observed [T, 7]
+    reward = reward_model(pose_compose(interest, offset_pose(truth).expand(T, 7)))  # of the true pose
+    unstable = torch.zeros(T, 1, dtype=torch.bool)
+    unstable[7] = True
+    reward[7] = -1e3  # an unstable step's reward says nothing about the pose
+    done = torch.zeros(T, 1, dtype=torch.bool)
+    done[-1] = True
+    poses = _pose([0, 0, 0.1]).expand(T, 7)
+    batch = TensorDict(
+        {
+            "observation": torch.zeros(T, 1), "ee_pose": poses, "interest_pose": interest,
+            "nominal_pose": poses, "alpha": torch.ones(T, 1), "beta": torch.ones(T, 1),
+            "next": {"ee_pose": poses, "interest_pose": interest, "nominal_pose": poses, "env_action": poses,
+                     "done": done, "reward": reward.unsqueeze(-1), "unstable": unstable},
+        },
+        [T],
+    )  # fmt: skip
+    store = DirectionalTargets(TargetConfig(), MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1]), reward_model)
+    assert store.add(batch) == 1
+    torch.testing.assert_close(store.offset, truth, atol=1e-6, rtol=0)
+    assert store.metrics()["offset_x_mm"] == pytest.approx(2.0, abs=1e-3) and store.offset_rms < 1e-4
+    restored = DirectionalTargets(
+        TargetConfig(), MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1]), reward_model
+    )
+    restored.load_state_dict(store.state_dict())
+    torch.testing.assert_close(restored.offset, store.offset)
+    assert len(restored.raw) == 1
