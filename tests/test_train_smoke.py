@@ -199,3 +199,13 @@ def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
 
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
+
+
+@pytest.mark.parametrize("adaptation", ["always", "variance", "distance", "time", "delayed"])
+def test_the_directional_learner_trains_under_every_adaptation(tmp_path, adaptation):
+    summary = train(_toy(adaptation, "agent=directional", "total_frames=100"), tmp_path)
+    rows = _rows(tmp_path / "metrics.csv")
+    assert summary["frames"] == 100 and summary["episodes"] >= 5  # 20-step episodes or shorter
+    stored = float(rows[-1]["train/stored_targets"])  # the gated steps of the finished episodes
+    assert 0 < stored <= 100
+    assert abs(float(rows[-1]["train/offset_x_mm"])) < 0.5  # the toy observes its interest pose truly
