@@ -60,7 +60,7 @@ _EPISODE_KEYS = (
     *(("next", k) for k in (*_POSES, "env_action", "done")),
 )
 #: What the interest object's offset is estimated from (``interest_offset="from_reward"``).
-_REWARD_KEYS = (("next", "reward"),)
+_REWARD_KEYS = (("next", "reward"), ("next", "unstable"))
 
 
 def pose_error(reference: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
@@ -205,24 +205,26 @@ class DirectionalTargets:
         stable = stable.reshape(-1)  # [N]: an unstable step's reward is not the pose's
         observed = steps["next", "interest_pose"][stable]  # [N, 7]
         reward = steps["next", "reward"].reshape(-1)[stable]  # [N]
-        self.offset, self.offset_rms = fit_interest_offset(observed, reward, self.reward_model, self.offset)
-        self.offset = self.offset.float()
+        offset, self.offset_rms = fit_interest_offset(observed, reward, self.reward_model, self.offset)
+        self.offset = offset.float()
         self.episodes = collections.deque(
             (self.episode_targets(e) for e in self.raw), maxlen=self.cfg.keep_episodes
         )
 
     def add(self, data: TensorDictBase) -> int:
         """Split ``data [T]`` at its episode ends, store each finished episode's targets; returns how many."""
-        keys = _EPISODE_KEYS + (_REWARD_KEYS if self.estimate_offset else ())
-        data = data.select(*keys).update(data.select(("next", "unstable"), strict=False))
-        steps = data if self.open is None else torch.cat([self.open, data])
+        selected = data.select(*_EPISODE_KEYS)
+        if self.estimate_offset:  # strict=False: the toy env has no unstable flag
+            selected.update(data.select(*_REWARD_KEYS, strict=False))
+        steps = selected if self.open is None else torch.cat([self.open, selected])
         ends = steps["next", "done"].reshape(-1).nonzero().reshape(-1).tolist()
         start = 0
         for end in ends:
             episode = steps[start : end + 1]
-            if self.estimate_offset:
+            if self.estimate_offset:  # its targets come with the refit below
                 self.raw.append(episode)
-            self.episodes.append(self.episode_targets(episode))
+            else:
+                self.episodes.append(self.episode_targets(episode))
             start = end + 1
         self.open = steps[start:] if start < steps.shape[0] else None
         if ends:
