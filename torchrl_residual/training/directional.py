@@ -312,7 +312,8 @@ class DirectionalLearner:
         )
         self.eval_policy = copy.deepcopy(self.actor) if cfg.average < 1.0 else self.actor  # the average
         self.policy = TensorDictSequential(self.eval_policy, noise)  # the average explores, pi is refit
-        self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        # foreach: the multi-tensor Adam, the same update with less per-step overhead on the CPU
+        self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, foreach=True)
         self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal, reward_model)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:

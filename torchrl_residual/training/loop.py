@@ -263,9 +263,13 @@ def train(
     if logger_id is None and logger is not None and hasattr(logger, "experiment"):
         logger_id = getattr(logger.experiment, "id", None)
     last_train: dict[str, float] = {}
+    eval_seconds = 0.0  # this process's time in evaluate_now
 
     def evaluate_now() -> dict:
+        nonlocal eval_seconds
+        t_eval = time.perf_counter()
         metrics = evaluate(eval_env, deterministic, ev.episodes, ev.seed)
+        eval_seconds += time.perf_counter() - t_eval
         history.append(
             {"frames": frames, "episodes": episodes, **{k: metrics[k] for k in EVAL_KEYS}, **last_train}
         )
@@ -351,6 +355,7 @@ def train(
         "train/success_last20": tracker.success_rate(20),
         "unstable_episodes": int(sum(r["unstable"] for r in episode_log.rows)),
         "wall_clock_s": time.perf_counter() - t_start,
+        "eval_wall_clock_s": eval_seconds,
     }
     extra.update(
         {k.removeprefix("train/"): v for k, v in last_train.items() if k in ("train/alpha", "train/updates")}
