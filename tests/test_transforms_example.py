@@ -44,3 +44,18 @@ def test_pendulum_residual_composition():
 
 if __name__ == "__main__":
     pytest.main([__file__, "-q"])
+
+
+def test_the_transforms_page_example_runs():
+    """docs/transforms.md's example, as printed there: the Panda residual env from the shipped demos."""
+    import contextlib
+    import io
+    import re
+
+    page = (EXAMPLE.parents[1] / "transforms.md").read_text()
+    code = re.search(r"## Example\n\n```python\n(.*?)```", page, re.S).group(1)
+    out = io.StringIO()
+    torch.manual_seed(0)  # the random residuals
+    with contextlib.redirect_stdout(out):
+        exec(compile(code, "docs/transforms.md", "exec"), {})
+    assert out.getvalue().split() == ["torch.Size([100,", "6])", "torch.Size([100,", "7])"]

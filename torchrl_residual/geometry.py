@@ -1,7 +1,7 @@
 """Quaternions and poses, batched, (w, x, y, z) like MuJoCo.
 
-Built on :mod:`pytorch_kinematics.transforms`; only what it lacks is written here
-(the shortest-path difference ``q1 ⊖ q2`` of the paper's impedance law, a batched
+Built on :mod:`pytorch_kinematics.transforms` (its ``rotation_conversions``, PyTorch3D's); only what it
+lacks is written here (the shortest-path difference ``q1 ⊖ q2`` of the paper's impedance law, a batched
 slerp that does not mutate its inputs, the eigenvector rotation average, poses).
 
 A pose is a ``[*B, 7]`` tensor ``[x, y, z, qw, qx, qy, qz]``. Every function
@@ -10,10 +10,41 @@ accepts leading batch dimensions and works in float32 and float64.
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import sys
+from pathlib import Path
+from types import ModuleType
 
 import torch
-from pytorch_kinematics import transforms as pkt
+
+
+def _rotation_conversions() -> ModuleType:
+    """``pytorch_kinematics.transforms.rotation_conversions``, a module that imports only torch.
+
+    ``import pytorch_kinematics`` also imports its URDF and MJCF parsers, MuJoCo when it is installed and
+    matplotlib (through ``arm_pytorch_utilities``). The transforms and the ProMP import this module, and
+    they must work without the simulator and the plotting stack, so the one file is loaded on its own
+    unless the package has been imported already.
+    """
+    name = "pytorch_kinematics.transforms.rotation_conversions"
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.find_spec("pytorch_kinematics")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("torchrl_residual.geometry needs the pytorch-kinematics package")
+    path = Path(next(iter(spec.submodule_search_locations)), "transforms", "rotation_conversions.py")
+    if not path.is_file():  # another layout: the package as it is
+        from pytorch_kinematics import transforms
+
+        return transforms
+    file_spec = importlib.util.spec_from_file_location("torchrl_residual._pk_rotation_conversions", path)
+    module = importlib.util.module_from_spec(file_spec)
+    file_spec.loader.exec_module(module)
+    return module
+
+
+pkt = _rotation_conversions()
 
 __all__ = [
     "quat_multiply",
