@@ -4,7 +4,7 @@ PY := .venv/bin/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup train test lint bench
+.PHONY: setup train test docs lint bench
 
 $(PY):
 	python3 -m venv .venv
@@ -20,6 +20,10 @@ train: $(PY)
 test: $(PY)
 	$(PY) -m ruff check .
 	$(PY) -m pytest -m "not slow" -q
+
+docs: $(PY)
+	$(PY) -m sphinx -W --keep-going -q -b html docs docs/_build/html
+	@echo "docs: docs/_build/html/index.html"
 
 lint: $(PY)
 	$(PY) -m ruff check .

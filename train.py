@@ -32,6 +32,13 @@ def main(cfg: DictConfig) -> float:
     except UsageError as err:  # a bad value or run dir: the message, not a traceback
         print(f"train.py: error: {err}", file=sys.stderr)
         sys.exit(2)
+    last20 = summary.get("train/success_last20")
+    last20 = "-" if last20 is None else f"{last20:.2f}"
+    print(
+        f"{hydra_cfg.runtime.output_dir}: final eval success {summary['eval/success_rate']:.2f} "
+        f"(best {summary['best/success_rate']:.2f}), training-episode success over the last 20 "
+        f"{last20}, {summary['frames']} frames in {summary['wall_clock_s']:.0f} s"
+    )
     return summary["eval/success_rate"]
 
 

@@ -209,3 +209,16 @@ def test_the_directional_learner_trains_under_every_adaptation(tmp_path, adaptat
     stored = float(rows[-1]["train/stored_targets"])  # the gated steps of the finished episodes
     assert 0 < stored <= 100
     assert abs(float(rows[-1]["train/offset_x_mm"])) < 0.5  # the toy observes its interest pose truly
+
+
+def test_train_py_prints_the_run_dir_and_its_result(tmp_path):
+    """train.py's last line: where the run is and what it reached, the numbers of its summary.json."""
+    proc = _run_train_py(
+        tmp_path, *TOY, "total_frames=100", "eval.every_frames=100", "checkpoint.every_frames=0"
+    )
+    out, _ = proc.communicate(timeout=600)
+    assert proc.returncode == 0, out[-3000:]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    last = out.strip().splitlines()[-1]
+    assert last.startswith(f"{tmp_path}: final eval success {summary['eval/success_rate']:.2f} ")
+    assert f"{summary['frames']} frames in " in last

@@ -27,7 +27,7 @@ _WARNED: weakref.WeakSet = weakref.WeakSet()
 
 def chi2_quantile(confidence: float, dofs: int) -> float:
     """Quantile of the chi-square distribution with ``dofs`` degrees of freedom (bisection on torch's
-    regularised incomplete gamma function, float64, |error| < 1e-9)."""
+    regularised incomplete gamma function, float64, absolute error below 1e-9)."""
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1), got {confidence}")
     k = torch.tensor(dofs / 2.0, dtype=torch.float64)
