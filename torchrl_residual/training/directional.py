@@ -33,7 +33,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torch import nn
-from torchrl.data import TensorSpec
+from torchrl.data import TensorDictReplayBuffer, TensorSpec, TensorStorage
 from torchrl.modules import MLP, AdditiveGaussianModule
 
 from torchrl_residual.geometry import (
@@ -125,8 +125,9 @@ class DirectionalTargets:
 
     :meth:`add` takes the collector's batches ``[T]`` (one env) as they come; steps of an unfinished episode
     wait until it ends. Each finished episode contributes its gated steps as ``observation``, ``target``
-    and ``weight``. With ``cfg.interest_offset = "from_reward"`` the interest object's unobserved offset is
-    refit to the rewards of the kept episodes after each finished one
+    and ``weight``; the kept episodes' targets fill a ``TensorDictReplayBuffer`` that :meth:`sample` draws
+    uniform batches from. With ``cfg.interest_offset = "from_reward"`` the interest object's unobserved
+    offset is refit to the rewards of the kept episodes after each finished one
     (:func:`~torchrl_residual.training.offset.fit_interest_offset`) and every kept episode's targets are
     recomputed with it. The state (for checkpoints) holds the finished episodes only: a resumed run starts
     a new episode.
@@ -158,7 +159,7 @@ class DirectionalTargets:
         self.episodes: collections.deque[TensorDictBase] = collections.deque(maxlen=cfg.keep_episodes)
         self.raw: collections.deque[TensorDictBase] = collections.deque(maxlen=cfg.keep_episodes)
         self.open: TensorDictBase | None = None  # the steps of the episode still running
-        self.stored: TensorDictBase | None = None  # the episodes' targets in one batch, for sampling
+        self.replay: TensorDictReplayBuffer | None = None  # the kept episodes' targets, refilled per episode
 
     def episode_error(self, episode: TensorDictBase) -> torch.Tensor:
         """The pose error to the configured reference ``[T + 1, 6]`` of one finished episode ``[T]``."""
@@ -230,12 +231,17 @@ class DirectionalTargets:
         if ends:
             if self.estimate_offset:
                 self.fit_offset()
-            self.stored = torch.cat(list(self.episodes))
+            self._refill()
         return len(ends)
 
+    def _refill(self) -> None:
+        """The replay holds exactly the kept episodes' targets (they change with each offset refit)."""
+        self.replay = TensorDictReplayBuffer(storage=TensorStorage(torch.cat(list(self.episodes))))  # [N]
+
     def sample(self, batch_size: int) -> TensorDictBase:
-        """A uniform batch of stored targets (from torch's global generator)."""
-        return self.stored[torch.randint(0, self.stored.shape[0], (batch_size,))]
+        """A uniform batch ``[batch_size]`` of stored targets (TorchRL's ``RandomSampler``: torch's global
+        generator, one ``randint`` per call)."""
+        return self.replay.sample(batch_size)
 
     def metrics(self) -> dict[str, float]:
         """The offset estimate (millimetres, degrees) and its fit's reward residual, when estimated."""
@@ -248,7 +254,7 @@ class DirectionalTargets:
         return out
 
     def __len__(self) -> int:
-        return 0 if self.stored is None else self.stored.shape[0]
+        return 0 if self.replay is None else len(self.replay)
 
     def state_dict(self) -> dict:
         return {"episodes": list(self.episodes), "raw": list(self.raw), "offset": self.offset.clone()}
@@ -258,7 +264,9 @@ class DirectionalTargets:
         self.raw = collections.deque(state.get("raw", []), maxlen=self.cfg.keep_episodes)
         self.offset = state.get("offset", torch.zeros(6)).float()
         self.open = None
-        self.stored = torch.cat(list(self.episodes)) if self.episodes else None
+        self.replay = None
+        if self.episodes:
+            self._refill()
 
 
 class _TanhMLP(nn.Module):
@@ -321,10 +329,13 @@ class DirectionalLearner:
         finished = self.targets.add(data)
         if finished == 0 or len(self.targets) == 0:
             return {}
-        for _ in range(finished * self.cfg.updates_per_episode):
-            batch = self.targets.sample(self.cfg.batch_size).to(self.device)
-            error = self.actor.module(batch["observation"]) - batch["target"]  # [N, 6]
-            loss = (batch["weight"] * error.pow(2).sum(-1)).mean()
+        n, size = finished * self.cfg.updates_per_episode, self.cfg.batch_size
+        # the n batches in one draw: the same indices as n draws of one batch, at one sampling call's cost
+        batches = self.targets.sample(n * size).reshape(n, size).to(self.device)
+        observation, target, weight = batches["observation"], batches["target"], batches["weight"]
+        for i in range(n):
+            error = self.actor.module(observation[i]) - target[i]  # [B, 6]
+            loss = (weight[i] * error.pow(2).sum(-1)).mean()
             self.optimizer.zero_grad(set_to_none=True)
             loss.backward()
             self.optimizer.step()
