@@ -25,6 +25,8 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from torchrl_residual.study import run_dir_override  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -37,7 +39,7 @@ def launch(path: Path, agent: str, seed: int, overrides: list[str]) -> int:
     if (path / "summary.json").exists():
         return 0
     cmd = [sys.executable, str(ROOT / "train.py"), f"agent={agent}", f"seed={seed}", "logger=none",
-           "progress=false", "eval.video=false", f"hydra.run.dir={path}", *overrides]  # fmt: skip
+           "progress=false", "eval.video=false", run_dir_override(path), *overrides]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     with open(path.parent / f"{path.name}.log", "w") as log:
         return subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT).returncode

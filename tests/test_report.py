@@ -144,3 +144,17 @@ def test_the_study_command_skips_finished_runs_and_checks_its_arguments(study, c
     with pytest.raises(SystemExit):
         study_main(["--strategies", "sometimes"])
     assert "invalid choice: 'sometimes'" in capsys.readouterr().err
+
+
+def test_the_study_command_runs_a_sweep_through_train_py(tmp_path):
+    """Each value of ``--sweep`` is one train.py run in its ``<key>=<value>`` folder (a path Hydra's
+    override grammar takes only quoted) with that value in its config."""
+    overrides = [o for o in TOY if not o.startswith(("logger", "progress", "total_frames"))]
+    out = tmp_path / "sweep"
+    sweep = ["--sweep", "adaptation.gate.start_step=2,5"]
+    paths = study_main(["--out", str(out), "--agents", "sac", "--strategies", "delayed", "--seeds", "0",
+                        "--frames", "40", *sweep, *overrides])  # fmt: skip
+    assert paths == [run_dir(out, "sac", "delayed", 0, f"adaptation.gate.start_step={v}") for v in (2, 5)]
+    for path, value in zip(paths, (2, 5)):
+        summary = json.loads((path / "summary.json").read_text())
+        assert summary["config"]["adaptation"]["gate"]["start_step"] == value and summary["frames"] == 40

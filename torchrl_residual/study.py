@@ -27,7 +27,7 @@ from pathlib import Path
 
 from torchrl_residual.argtypes import at_least
 
-__all__ = ["STRATEGIES", "AGENTS", "run_dir", "launch", "main"]
+__all__ = ["STRATEGIES", "AGENTS", "run_dir", "run_dir_override", "launch", "main"]
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The paper's strategies (``conf/adaptation``) and the learners (``conf/agent``).
@@ -39,6 +39,13 @@ def run_dir(out: Path, agent: str, strategy: str, seed: int, setting: str | None
     """``<out>/<agent>/<strategy>[/<key>=<value>]/seed<seed>``."""
     base = Path(out) / agent / strategy
     return (base if setting is None else base / setting) / f"seed{seed}"
+
+
+def run_dir_override(path: Path) -> str:
+    """``hydra.run.dir=<path>`` quoted for Hydra's override grammar, which refuses a bare ``=`` in a value
+    (an ablation's ``<key>=<value>`` folder)."""
+    quote = "'" if "'" not in str(path) else '"'
+    return f"hydra.run.dir={quote}{path}{quote}"
 
 
 def sweep_values(text: str) -> tuple[str, list[str]]:
@@ -58,7 +65,7 @@ def launch(path: Path, agent: str, strategy: str, seed: int, frames: int, overri
     path.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, str(ROOT / "train.py"), f"agent={agent}", f"adaptation={strategy}", f"seed={seed}",
            f"total_frames={frames}", "logger=csv", "progress=false", f"eval.video={str(video).lower()}",
-           f"hydra.run.dir={path}", *overrides]  # fmt: skip
+           run_dir_override(path), *overrides]  # fmt: skip
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     with open(path / "study_run.log", "w") as log:
         return subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
