@@ -25,7 +25,7 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from torchrl_residual.study import run_dir_override  # noqa: E402
+from torchrl_residual.study import run_dir_override
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -67,7 +67,7 @@ def row(out: Path, agent: str, variant: str, seeds: list[int]) -> dict:
         "seconds": [round(s["wall_clock_s"]) for s in summaries],
         "eval_seconds": [
             None if s.get("eval_wall_clock_s") is None else round(s["eval_wall_clock_s"]) for s in summaries
-        ],  # fmt: skip
+        ],
     }
 
 
