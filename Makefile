@@ -4,7 +4,7 @@ PY := .venv/bin/python
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup train test docs lint bench
+.PHONY: setup train test docs core lint bench
 
 $(PY):
 	python3 -m venv .venv
@@ -24,6 +24,20 @@ test: $(PY)
 docs: $(PY)
 	$(PY) -m sphinx -W --keep-going -q -b html docs docs/_build/html
 	@echo "docs: docs/_build/html/index.html"
+
+# The core install alone (no extras) in its own venv, from a built copy of the package: no simulator and no
+# training stack installed, and the transforms, the ProMP, the demos and the pendulum example run.
+CORE := .venv-core/bin/python
+core:
+	rm -rf .venv-core
+	python3 -m venv .venv-core
+	$(CORE) -m pip install -q --upgrade pip
+	$(CORE) -m pip install -q torch==2.13.0
+	$(CORE) -m pip install -q . pytest
+	$(CORE) -c "import importlib.util as u, sys; extra = [m for m in ('mujoco', 'dm_control', 'hydra', \
+		'wandb', 'imageio', 'tqdm') if u.find_spec(m)]; sys.exit(f'the core install brought {extra}' if extra else 0)"
+	cd tests && ../$(CORE) -m pytest -q -p no:cacheprovider test_import_boundary.py
+	$(CORE) docs/examples/residual_pendulum.py
 
 lint: $(PY)
 	$(PY) -m ruff check .

@@ -66,6 +66,35 @@ def test_the_report_writes_the_figures_and_the_tables_means(study, tmp_path):
     assert (tmp_path / "promp.png").stat().st_size > 1000  # the ProMP figure of a run
     text = (tmp_path / "results.md").read_text()
     assert "| always | 2 |" in text and "![sac](fig7_sac.png)" in text
+    assert not (tmp_path / "cover.png").exists()  # no run of the variance gate: no cover
+
+
+def test_the_per_run_rows_read_each_runs_episodes(study, tmp_path):
+    import csv
+
+    from torchrl_residual.report import seed_rows
+
+    runs = load_runs(study)["sac"]
+    rows = seed_rows(runs["always"])
+    assert [r["seed"] for r in rows] == [0, 1]
+    for row in rows:
+        path = run_dir(study, "sac", "always", row["seed"])
+        with open(path / "episodes.csv") as f:
+            episodes = list(csv.DictReader(f))
+        success = [float(e["success"]) for e in episodes]
+        rewards = [float(e["return"]) for e in episodes]
+        summary = json.loads((path / "summary.json").read_text())
+        assert row["final"] == summary["eval/success_rate"] and row["best"] == summary["best/success_rate"]
+        assert row["train_success_last20"] == pytest.approx(summary["train/success_last20"])
+        assert row["train_return_last20"] == pytest.approx(statistics.fmean(rewards[-20:]))
+        assert row["success_first10"] == pytest.approx(statistics.fmean(success[:10]))
+        assert row["episode0_success"] == success[0]
+        first = [i for i, s in enumerate(success) if s > 0.5]
+        assert row["first_success"] == (first[0] if first else None)
+    (nominal,) = {r["episode0_success"] for r in seed_rows(runs["nominal"])}  # no training episodes
+    assert nominal is None
+    write_report(study, tmp_path)
+    assert "| always | 1 |" in (tmp_path / "results.md").read_text()  # the per-run table
 
 
 def test_the_snapshot_strips_come_from_the_runs_videos(study, tmp_path):
@@ -81,6 +110,27 @@ def test_the_snapshot_strips_come_from_the_runs_videos(study, tmp_path):
     write_report(copy, tmp_path / "out")
     assert (tmp_path / "out" / "strip_sac.png").stat().st_size > 1000
     assert "(strip_sac.png)" in (tmp_path / "out" / "results.md").read_text()
+
+
+def test_the_cover_shows_the_scene_and_each_learners_eval_under_the_variance_gate(study, tmp_path):
+    import torch
+
+    from torchrl_residual.training.logging import RunMedia
+
+    copy = tmp_path / "study"
+    shutil.copytree(study, copy)
+    for seed in (0, 1):  # the variance runs: a copy of the always-on runs with their adaptation renamed
+        target = run_dir(copy, "sac", "variance", seed)
+        shutil.copytree(run_dir(copy, "sac", "always", seed), target)
+        summary = json.loads((target / "summary.json").read_text())
+        (target / "summary.json").write_text(json.dumps({**summary, "adaptation": "variance"}))
+    write_report(copy, tmp_path / "plain")
+    plain = (tmp_path / "plain" / "cover.png").stat().st_size  # the curve alone: no videos
+    clip = torch.randint(0, 255, (1, 12, 3, 24, 32), dtype=torch.uint8)  # [1, T, C, H, W]
+    RunMedia(run_dir(copy, "sac", "variance", 0)).log_video("final_policy", clip)
+    write_report(copy, tmp_path / "out")
+    assert (tmp_path / "out" / "cover.png").stat().st_size > plain > 1000  # the scene's two frames added
+    assert "](cover.png)" in (tmp_path / "out" / "results.md").read_text()
 
 
 def test_an_ablation_plots_success_against_the_swept_value_with_the_gates_opening_step(tmp_path):

@@ -16,12 +16,17 @@ It writes, per learner:
 * ``strip_<learner>.png``: five frames of the first eval start under the nominal and under the learner's
   best strategy (the paper's Figs. 4 and 5), from the ``final_policy.mp4`` of their first seeds;
 * ``promp.png``: the ProMP figure (the paper's Fig. 3) of the first run that drew one;
+* ``cover.png``: one frame of the scene and the eval success over frames of each learner under the variance
+  gate (``python train.py adaptation=variance`` with each ``agent=``), with the nominal's, as one figure;
 * with ``--ablation KEY`` (a study made with ``--sweep KEY=...``): ``ablation_<KEY>.png`` and
   ``ablation_<KEY>.md``, the final eval success and the training success over the last 20 episodes against
   the value of ``KEY`` in each run's config, per learner and strategy, with the median step at which the gate
   opened (``eval/gate_open_step``);
 * ``results.md``: one table per learner, mean +- std over seeds of the final and best eval success, the
-  training-episode success over the last 20 episodes, steps to success, return and seconds per run.
+  training-episode success over the last 20 episodes, steps to success, return and seconds per run; then
+  one row per run (:func:`seed_rows`): its final and best eval success, the training episodes' success and
+  reward over the last 20, the first successful training episode, the success of episode 0 and over the
+  first 10 episodes, and the median step at which the gate opened in the final evaluation.
 
 Episode curves are smoothed per seed with a running mean over ``--window`` episodes (10) before averaging.
 """
@@ -44,7 +49,7 @@ import numpy as np  # noqa: E402
 
 from torchrl_residual.argtypes import at_least  # noqa: E402
 
-__all__ = ["Run", "load_runs", "table_rows", "write_report", "main"]
+__all__ = ["Run", "load_runs", "table_rows", "seed_rows", "write_report", "main"]
 
 PANELS = (
     ("return", "average reward per episode"),
@@ -138,6 +143,49 @@ def table_rows(strategies: dict[str, list[Run]]) -> list[dict]:
     return rows
 
 
+def seed_rows(runs: list[Run]) -> list[dict]:
+    """One row per run, by seed: ``final`` and ``best`` eval success, ``train_success_last20`` and
+    ``train_return_last20`` (means over the last 20 training episodes), ``first_success`` (the index of the
+    first successful training episode, ``None`` if none), ``episode0_success``, ``success_first10`` and
+    ``gate_open_step`` (the final evaluation's median); the training keys are ``None`` without episodes."""
+    rows = []
+    for run in sorted(runs, key=lambda r: r.summary["seed"]):
+        success = [e["success"] for e in run.episodes]  # [episodes]
+        rewards = [e["return"] for e in run.episodes]
+        trained = bool(success)
+        rows.append({
+            "seed": run.summary["seed"],
+            "final": run.summary["eval/success_rate"],
+            "best": run.summary["best/success_rate"],
+            "train_success_last20": statistics.fmean(success[-20:]) if trained else None,
+            "train_return_last20": statistics.fmean(rewards[-20:]) if trained else None,
+            "first_success": next((i for i, s in enumerate(success) if s > 0.5), None),
+            "episode0_success": success[0] if trained else None,
+            "success_first10": statistics.fmean(success[:10]) if trained else None,
+            "gate_open_step": run.summary.get("eval/gate_open_step"),
+        })  # fmt: skip
+    return rows
+
+
+def _value(value, fmt: str = "{:.2f}") -> str:
+    return "-" if value is None else fmt.format(value)
+
+
+def _seed_lines(agent: str, strategies: dict[str, list[Run]]) -> list[str]:
+    lines = [f"Per run ({agent}):", "",
+             "| strategy | seed | final eval | best | training success, last 20 | training return, last 20 | "
+             "first successful episode | episode 0 succeeds | success, first 10 | gate opens at step |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for strategy, runs in sorted(strategies.items()):
+        for r in seed_rows(runs):
+            cells = [strategy, r["seed"], _value(r["final"], "{:.1f}"), _value(r["best"], "{:.1f}"),
+                     _value(r["train_success_last20"]), _value(r["train_return_last20"], "{:.1f}"),
+                     _value(r["first_success"], "{}"), _value(r["episode0_success"], "{:.0f}"),
+                     _value(r["success_first10"], "{:.1f}"), _value(r["gate_open_step"], "{:g}")]  # fmt: skip
+            lines.append("| " + " | ".join(str(c) for c in cells) + " |")
+    return [*lines, ""]
+
+
 def _smooth(values: list[float], window: int) -> np.ndarray:
     x = np.asarray(values, dtype=float)
     return np.array([x[max(0, i - window + 1) : i + 1].mean() for i in range(len(x))])
@@ -204,6 +252,50 @@ def _strip(rows: dict[str, Path], path: Path) -> Path:
 def _first_video(runs: list[Run]) -> Path | None:
     videos = [r.path / "final_policy.mp4" for r in sorted(runs, key=lambda r: r.summary["seed"])]
     return next((v for v in videos if v.exists()), None)
+
+
+def _cover(learners: dict[str, dict[str, list[Run]]], path: Path, strategy: str = "variance") -> Path | None:
+    """The scene (the first and last frame of a learner's first recorded eval video under ``strategy``) beside
+    the eval success over frames of every learner under ``strategy`` (mean over seeds, one-std band) and the
+    nominal's level; ``None`` when no learner ran ``strategy``."""
+    curves = {a: s[strategy] for a, s in sorted(learners.items()) if strategy in s}
+    if not curves:
+        return None
+
+    def final(agent: str) -> float:
+        return statistics.fmean(r.summary["eval/success_rate"] for r in curves[agent])
+
+    shown = max(curves, key=final)  # the scene of the best learner's first seed
+    video = _first_video(curves[shown])
+    scene = _frames(video, 2) if video is not None else []
+    fig = plt.figure(figsize=(12 if scene else 6.5, 3.6))
+    grid = fig.add_gridspec(1, 3 if scene else 1, width_ratios=[1, 1, 1.7] if scene else None)
+    captions = (f"start of an eval episode, {strategy} gate", f"its end, agent={shown}")
+    for i, (frame, caption) in enumerate(zip(scene, captions)):
+        ax = fig.add_subplot(grid[0, i])
+        ax.imshow(frame)
+        ax.set_title(caption, fontsize=9)
+        ax.axis("off")
+    ax = fig.add_subplot(grid[0, -1])
+    colors = plt.get_cmap("tab10")
+    for i, (agent, runs) in enumerate(curves.items()):
+        step = runs[0].metrics[1]["frames"] if len(runs[0].metrics) > 1 else 1.0
+        success = [np.array([row["eval/success_rate"] for row in r.metrics]) for r in runs]
+        _band(ax, success, 0.0, step, f"agent={agent} ({len(runs)} seeds)", colors(i))
+    nominal = next((s["nominal"] for s in learners.values() if "nominal" in s), [])
+    if nominal:
+        level = statistics.fmean(r.summary["eval/success_rate"] for r in nominal)
+        ax.axhline(level, color="red", linestyle="--", label="nominal ProMP")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel("frames (policy steps at 10 Hz; 100 per episode)")
+    ax.set_ylabel("eval success rate (10 fixed starts)")
+    ax.set_title(f"python train.py adaptation={strategy}", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="center right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def config_value(run: Run, key: str):
@@ -295,7 +387,14 @@ def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dic
             lines.append(f"| {r['strategy']} | {r['seeds']} | {_cell(r['final'])} | {_cell(r['best'])} | "
                          f"{_cell(r['train_last20'])} | {_cell(r['steps'])} | {_cell(r['return'])} | "
                          f"{_cell(r['seconds'])} |")  # fmt: skip
-        lines.append("")
+        lines += ["", *_seed_lines(agent, {k: v for k, v in strategies.items() if k != "nominal"})]
+    if _cover(learners, out / "cover.png"):
+        lines = [
+            *lines[:2],
+            "![the scene and the eval success under the variance gate](cover.png)",
+            "",
+            *lines[2:],
+        ]
     if best:
         _figure(best, out / "fig7_best.png", "best strategy of each learner", window, False)
     drawn = sorted(study.rglob("promp.png"))
