@@ -3,9 +3,7 @@
     python -m torchrl_residual.report runs/study --out docs/results
 
 It reads only run directories (any folder below the study dir holding a ``summary.json``, so hand-made
-runs count too) and groups them by learner (``agent``) and strategy (``adaptation``) as their
-``summary.json`` says.
-It writes, per learner:
+runs count too), grouped by learner (``agent``) and strategy (``adaptation``). It writes, per learner:
 
 * ``fig7_<learner>.png``: the paper's three panels over training episodes (the exploring policy's own
   episodes, ``episodes.csv``): average reward per episode, steps until the episode succeeds, success rate;
@@ -16,17 +14,12 @@ It writes, per learner:
 * ``strip_<learner>.png``: five frames of the first eval start under the nominal and under the learner's
   best strategy (the paper's Figs. 4 and 5), from the ``final_policy.mp4`` of their first seeds;
 * ``promp.png``: the ProMP figure (the paper's Fig. 3) of the first run that drew one;
-* ``cover.png``: one frame of the scene and the eval success over frames of each learner under the variance
-  gate (``python train.py adaptation=variance`` with each ``agent=``), with the nominal's, as one figure;
-* with ``--ablation KEY`` (a study made with ``--sweep KEY=...``): ``ablation_<KEY>.png`` and
-  ``ablation_<KEY>.md``, the final eval success and the training success over the last 20 episodes against
-  the value of ``KEY`` in each run's config, per learner and strategy, with the median step at which the gate
-  opened (``eval/gate_open_step``);
+* ``cover.png``: the scene beside each learner's eval success over frames under the variance gate;
+* with ``--ablation KEY`` (a study made with ``--sweep KEY=...``): ``ablation_<KEY>.png`` and ``.md``, the
+  final eval and the last 20 training episodes' success against ``KEY``'s value, and the gate's opening step;
 * ``results.md``: one table per learner, mean +- std over seeds of the final and best eval success, the
   training-episode success over the last 20 episodes, steps to success, return and seconds per run; then
-  one row per run (:func:`seed_rows`): its final and best eval success, the training episodes' success and
-  reward over the last 20, the first successful training episode, the success of episode 0 and over the
-  first 10 episodes, and the median step at which the gate opened in the final evaluation.
+  one row per run (:func:`seed_rows`).
 
 Episode curves are smoothed per seed with a running mean over ``--window`` episodes (10) before averaging.
 """
@@ -105,9 +98,8 @@ def load_runs(study: Path, check_budgets: bool = True) -> dict[str, dict[str, li
             if check_budgets and len(budgets) > 1 and strategy != "nominal":
                 shown = ", ".join(f"{r.path} ({r.budget})" for r in members)
                 raise ValueError(f"report: {agent} / {strategy} mixes budgets (total_frames): {shown}")
-    nominal_by_seed: dict[
-        int, Run
-    ] = {}  # the nominal learns nothing: one run per seed, whichever agent ran it
+    # the nominal learns nothing: one run per seed, whichever agent ran it
+    nominal_by_seed: dict[int, Run] = {}
     for strategies in groups.values():
         for run in strategies.pop("nominal", []):
             nominal_by_seed.setdefault(run.summary["seed"], run)
@@ -262,10 +254,8 @@ def _cover(learners: dict[str, dict[str, list[Run]]], path: Path, strategy: str 
     if not curves:
         return None
 
-    def final(agent: str) -> float:
-        return statistics.fmean(r.summary["eval/success_rate"] for r in curves[agent])
-
-    shown = max(curves, key=final)  # the scene of the best learner's first seed
+    # the scene of the first seed of the learner with the best final eval success
+    shown = max(curves, key=lambda a: statistics.fmean(r.summary["eval/success_rate"] for r in curves[a]))
     video = _first_video(curves[shown])
     scene = _frames(video, 2) if video is not None else []
     fig = plt.figure(figsize=(12 if scene else 6.5, 3.6))
