@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 DOCS = Path(__file__).resolve().parents[1] / "docs"
-PAGES = sorted(p for p in DOCS.glob("*.md"))
+PAGES = [*sorted(DOCS.glob("*.md")), DOCS.parent / "README.md"]
 COMMAND = re.compile(r"(python |train\.py|make [a-z]|benchmarks/|\.venv/bin/)")
 MEASURED = re.compile(r"success|seconds|\bs / |\bms\b|return|frames|wall|time \(", re.IGNORECASE)
 
