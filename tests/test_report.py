@@ -208,3 +208,18 @@ def test_the_study_command_runs_a_sweep_through_train_py(tmp_path):
     for path, value in zip(paths, (2, 5)):
         summary = json.loads((path / "summary.json").read_text())
         assert summary["config"]["adaptation"]["gate"]["start_step"] == value and summary["frames"] == 40
+
+
+def test_a_rates_band_stays_within_zero_and_one():
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    from torchrl_residual.report import _band
+
+    curves = [np.array([1.0, 0.5]), np.array([1.0, 0.5]), np.array([0.0, 0.5])]  # [seeds][evaluations]
+    for rate, inside in ((True, True), (False, False)):
+        fig, ax = plt.subplots()
+        _band(ax, curves, 0.0, 500.0, "runs", "tab:blue", rate=rate)
+        y = ax.collections[0].get_paths()[0].vertices[:, 1]
+        assert ((y >= 0) & (y <= 1)).all() == inside  # 0.67 +- 0.47 at the first evaluation
+        plt.close(fig)

@@ -183,13 +183,14 @@ def _smooth(values: list[float], window: int) -> np.ndarray:
     return np.array([x[max(0, i - window + 1) : i + 1].mean() for i in range(len(x))])
 
 
-def _band(ax, curves: list[np.ndarray], x0: float, dx: float, label: str, color) -> None:
+def _band(ax, curves: list[np.ndarray], x0: float, dx: float, label: str, color, rate: bool = False) -> None:
     n = min(len(c) for c in curves)
     stack = np.stack([c[:n] for c in curves])  # [seeds, n]
     x = x0 + dx * np.arange(n)
     mean, std = stack.mean(0), stack.std(0)
     ax.plot(x, mean, color=color, label=label)
-    ax.fill_between(x, mean - std, mean + std, color=color, alpha=0.2)
+    low, high = (np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)) if rate else (mean - std, mean + std)
+    ax.fill_between(x, low, high, color=color, alpha=0.2)  # a rate's band stays within [0, 1]
 
 
 def _figure(strategies: dict[str, list[Run]], path: Path, title: str, window: int, evaluation: bool) -> Path:
@@ -204,10 +205,10 @@ def _figure(strategies: dict[str, list[Run]], path: Path, title: str, window: in
             elif evaluation:
                 curves = [np.array([row[key] for row in r.metrics]) for r in runs]
                 step = runs[0].metrics[1]["frames"] if len(runs[0].metrics) > 1 else 1.0
-                _band(ax, curves, 0.0, step, strategy, colors(i))
+                _band(ax, curves, 0.0, step, strategy, colors(i), rate=key == "eval/success_rate")
             elif all(r.episodes for r in runs):
                 curves = [_smooth([e[key] for e in r.episodes], window) for r in runs]
-                _band(ax, curves, 0.0, 1.0, strategy, colors(i))
+                _band(ax, curves, 0.0, 1.0, strategy, colors(i), rate=key == "success")
             ax.set_xlabel("frames" if evaluation else "episode")
             ax.set_title(name)
     axes[0].legend(fontsize=7)
@@ -271,7 +272,7 @@ def _cover(learners: dict[str, dict[str, list[Run]]], path: Path, strategy: str 
     for i, (agent, runs) in enumerate(curves.items()):
         step = runs[0].metrics[1]["frames"] if len(runs[0].metrics) > 1 else 1.0
         success = [np.array([row["eval/success_rate"] for row in r.metrics]) for r in runs]
-        _band(ax, success, 0.0, step, f"agent={agent} ({len(runs)} seeds)", colors(i))
+        _band(ax, success, 0.0, step, f"agent={agent} ({len(runs)} seeds)", colors(i), rate=True)
     nominal = next((s["nominal"] for s in learners.values() if "nominal" in s), [])
     if nominal:
         level = statistics.fmean(r.summary["eval/success_rate"] for r in nominal)
