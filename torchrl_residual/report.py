@@ -193,6 +193,13 @@ def _band(ax, curves: list[np.ndarray], x0: float, dx: float, label: str, color,
     ax.fill_between(x, low, high, color=color, alpha=0.2)  # a rate's band stays within [0, 1]
 
 
+def _eval_band(ax, runs: list[Run], key: str, label: str, color) -> None:
+    """``key`` of each run's evaluations (``metrics.csv``) over frames, as a band over the runs."""
+    step = runs[0].metrics[1]["frames"] if len(runs[0].metrics) > 1 else 1.0
+    curves = [np.array([row[key] for row in r.metrics]) for r in runs]
+    _band(ax, curves, 0.0, step, label, color, rate=key == "eval/success_rate")
+
+
 def _figure(strategies: dict[str, list[Run]], path: Path, title: str, window: int, evaluation: bool) -> Path:
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     panels = EVAL_PANELS if evaluation else PANELS
@@ -203,9 +210,7 @@ def _figure(strategies: dict[str, list[Run]], path: Path, title: str, window: in
                 level = statistics.fmean(r.summary[key if evaluation else NOMINAL_KEYS[key]] for r in runs)
                 ax.axhline(level, color="red", linestyle="--", label="nominal")
             elif evaluation:
-                curves = [np.array([row[key] for row in r.metrics]) for r in runs]
-                step = runs[0].metrics[1]["frames"] if len(runs[0].metrics) > 1 else 1.0
-                _band(ax, curves, 0.0, step, strategy, colors(i), rate=key == "eval/success_rate")
+                _eval_band(ax, runs, key, strategy, colors(i))
             elif all(r.episodes for r in runs):
                 curves = [_smooth([e[key] for e in r.episodes], window) for r in runs]
                 _band(ax, curves, 0.0, 1.0, strategy, colors(i), rate=key == "success")
@@ -270,9 +275,7 @@ def _cover(learners: dict[str, dict[str, list[Run]]], path: Path, strategy: str 
     ax = fig.add_subplot(grid[0, -1])
     colors = plt.get_cmap("tab10")
     for i, (agent, runs) in enumerate(curves.items()):
-        step = runs[0].metrics[1]["frames"] if len(runs[0].metrics) > 1 else 1.0
-        success = [np.array([row["eval/success_rate"] for row in r.metrics]) for r in runs]
-        _band(ax, success, 0.0, step, f"agent={agent} ({len(runs)} seeds)", colors(i), rate=True)
+        _eval_band(ax, runs, "eval/success_rate", f"agent={agent} ({len(runs)} seeds)", colors(i))
     nominal = next((s["nominal"] for s in learners.values() if "nominal" in s), [])
     if nominal:
         level = statistics.fmean(r.summary["eval/success_rate"] for r in nominal)
@@ -354,6 +357,8 @@ def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dic
     out.mkdir(parents=True, exist_ok=True)
     tables, best = {}, {}
     lines = [f"# Results of {study}", ""]
+    if _cover(learners, out / "cover.png"):
+        lines += ["![the scene and the eval success under the variance gate](cover.png)", ""]
     for agent, strategies in sorted(learners.items()):
         _figure(strategies, out / f"fig7_{agent}.png", f"{agent}: training episodes", window, False)
         _figure(strategies, out / f"eval_{agent}.png", f"{agent}: evaluation", window, True)
@@ -379,13 +384,6 @@ def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dic
                          f"{_cell(r['train_last20'])} | {_cell(r['steps'])} | {_cell(r['return'])} | "
                          f"{_cell(r['seconds'])} |")  # fmt: skip
         lines += ["", *_seed_lines(agent, {k: v for k, v in strategies.items() if k != "nominal"})]
-    if _cover(learners, out / "cover.png"):
-        lines = [
-            *lines[:2],
-            "![the scene and the eval success under the variance gate](cover.png)",
-            "",
-            *lines[2:],
-        ]
     if best:
         _figure(best, out / "fig7_best.png", "best strategy of each learner", window, False)
     drawn = sorted(study.rglob("promp.png"))
