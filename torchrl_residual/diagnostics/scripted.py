@@ -175,7 +175,10 @@ def setup(args: argparse.Namespace, parser: argparse.ArgumentParser):
     except ValueError as err:
         parser.error(str(err))
     torch.set_num_threads(cfg.num_threads)
-    env = make_training_env(cfg, fit_nominal(cfg), seed=cfg.eval.seed)
+    try:  # the demonstrations and the env's arguments are the user's: usage errors
+        env = make_training_env(cfg, fit_nominal(cfg), seed=cfg.eval.seed)
+    except ValueError as err:
+        parser.error(str(err))
     learner = None
     if args.policy == "feedback":
         policy = feedback_residual(env, args.gains)

@@ -45,6 +45,7 @@ from torchrl_residual.geometry import (
     quat_slerp,
 )
 
+from .checkpoint import tensordict_from_plain, tensordict_to_plain
 from .config import DirectionalConfig, TargetConfig
 from .offset import fit_interest_offset, offset_pose
 
@@ -257,11 +258,21 @@ class DirectionalTargets:
         return 0 if self.replay is None else len(self.replay)
 
     def state_dict(self) -> dict:
-        return {"episodes": list(self.episodes), "raw": list(self.raw), "offset": self.offset.clone()}
+        """The kept episodes as nested dicts of tensors (weights-only loadable) and the offset ``[6]``."""
+        return {
+            "episodes": [tensordict_to_plain(td) for td in self.episodes],
+            "raw": [tensordict_to_plain(td) for td in self.raw],
+            "offset": self.offset.clone(),
+        }
 
     def load_state_dict(self, state: dict) -> None:
-        self.episodes = collections.deque(state["episodes"], maxlen=self.cfg.keep_episodes)
-        self.raw = collections.deque(state.get("raw", []), maxlen=self.cfg.keep_episodes)
+        """Restore :meth:`state_dict`'s output (episodes as plain dicts, or as TensorDicts)."""
+
+        def restored(items):
+            return [p if isinstance(p, TensorDictBase) else tensordict_from_plain(p) for p in items]
+
+        self.episodes = collections.deque(restored(state["episodes"]), maxlen=self.cfg.keep_episodes)
+        self.raw = collections.deque(restored(state.get("raw", [])), maxlen=self.cfg.keep_episodes)
         self.offset = state.get("offset", torch.zeros(6)).float()
         self.open = None
         self.replay = None

@@ -29,6 +29,7 @@ from torchrl.envs import ObservationNorm
 from torchrl_residual.geometry import pose_compose
 
 from .config import TrainConfig
+from .validation import UsageError
 
 __all__ = [
     "NominalModel",
@@ -62,8 +63,11 @@ def _demonstrations(cfg: TrainConfig) -> tuple[list[torch.Tensor], list[torch.Te
 
     path = DEFAULT_DEMOS if cfg.demos is None else cfg.demos
     if not os.path.exists(path):
-        raise ValueError(f"demos: no such file or directory {str(path)!r}")
-    demos = load_demonstrations(path)
+        raise UsageError(f"demos: no such file or directory {str(path)!r}")
+    try:
+        demos = load_demonstrations(path)
+    except ValueError as err:  # a user's file: the usage-error path, naming the key and the file
+        raise UsageError(f"demos: {err}") from None
     return [d.position for d in demos], [d.quaternion for d in demos]
 
 
@@ -97,7 +101,7 @@ def _base_env(cfg: TrainConfig, seed: int, from_pixels: bool):
         try:
             return PoseLagEnv(seed=seed, **cfg.env.config)
         except TypeError as err:
-            raise ValueError(f"env.config: {err}") from err
+            raise UsageError(f"env.config: {err}") from err
     from torchrl_residual.envs import make_env
 
     kwargs = {}

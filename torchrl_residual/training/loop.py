@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 
 from .checkpoint import (
     CHECKPOINT_NAME,
+    ResetRandomState,
     env_rng_state,
     load_checkpoint,
     rng_state,
@@ -219,6 +220,8 @@ def train(
     # ---- build: demonstrations -> ProMP -> residual envs (train + fixed-start eval)
     nominal = fit_nominal(cfg)
     env = make_training_env(cfg, nominal, seed=cfg.seed)
+    reset_state = ResetRandomState()  # the env's random state before its last reset, for checkpoints
+    env.append_transform(reset_state)
     eval_env = make_training_env(cfg, nominal, seed=ev.seed)
     history = MetricsHistory(run_dir / "metrics.csv")
     episode_log = MetricsHistory(run_dir / "episodes.csv")
@@ -251,8 +254,7 @@ def train(
     logger_id = None
     if state is not None:
         learner.load_state_dict(state["learner"])
-        set_rng_state(state["rng"])
-        set_env_rng_state(env, state["env_rng"])
+        set_env_rng_state(env, state["env_rng"])  # the collector's first reset draws the run's next start
         frames, episodes = state["frames"], state["episodes"]
         next_eval, next_ckpt = state["next_eval"], state["next_ckpt"]
         history = MetricsHistory(run_dir / "metrics.csv", state["history"])
@@ -281,7 +283,7 @@ def train(
         state = {
             "learner": learner.state_dict(keep_replay=ck.keep_replay),
             "rng": rng_state(),
-            "env_rng": env_rng_state(env),
+            "env_rng": reset_state.state if reset_state.state is not None else env_rng_state(env),
             "frames": frames,
             "episodes": episodes,
             "next_eval": next_eval,
@@ -311,6 +313,8 @@ def train(
             init_random_frames=max(0, learner.init_random_frames - frames),
             auto_register_policy_transforms=False,
         )
+        if state is not None:  # after the collector's set-up, which calls the policy once (its noise draws)
+            set_rng_state(state["rng"])
         for data in collector:
             _refuse_non_finite(data, frames)
             finished = tracker.add(data, frames)
