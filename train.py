@@ -1,7 +1,8 @@
 """Train the residual policy on the ProMP nominal (paper Sec. IV): ``python train.py adaptation=variance``.
 
 Groups: ``adaptation`` (nominal, always, variance, distance, time, delayed), ``env`` (ubongo, toy),
-``agent`` (sac), ``logger`` (wandb, csv, none); ``python train.py --cfg job`` prints every key. Multirun:
+``agent`` (sac_directional, the default; sac, the paper's; directional), ``logger`` (wandb, csv, none);
+``python train.py --cfg job`` prints every key. Multirun:
 ``python train.py -m adaptation=nominal,always,variance,distance seed=0,1,2,3,4``. Outputs (metrics.csv,
 summary.json, learning_curves.png, promp.png, final_policy.mp4, checkpoint.pt) go to Hydra's run dir.
 ``python train.py resume=true hydra.run.dir=DIR [total_frames=N]`` continues the run in DIR with its own

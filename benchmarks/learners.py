@@ -9,8 +9,9 @@ so an interrupted benchmark resumes), ``--jobs`` at a time (default 2, one per c
 thread). Extra arguments are Hydra overrides applied to every run. Per learner and variant it prints the final
 and best eval success per seed (10 fixed starts), the training-episode success over the last 20 episodes
 (the paper's metric), the frames until the first evaluation at or above 0.8, and the seconds per run
-(``wall_clock_s``: training and evaluation, without the figures and the video), and the seconds of those spent
-in the evaluations (``eval_wall_clock_s``).
+(``wall_clock_s``: training and evaluation, without the figures and the video), the seconds of those spent
+in the evaluations (``eval_wall_clock_s``), and the final policy's success on the ``eval.new_starts`` new
+starts of ``eval.new_seed`` (``new/success_rate``; 40 of seed 7000 by default).
 """
 
 from __future__ import annotations
@@ -64,6 +65,8 @@ def row(out: Path, agent: str, variant: str, seeds: list[int]) -> dict:
         "best": [s["best/success_rate"] for s in summaries],
         "train_last20": [s.get("train/success_last20") for s in summaries],
         "frames_to_0.8": reach,
+        "new_starts": [s.get("new/success_rate") for s in summaries],
+        "new_std": [s.get("new/success_std") for s in summaries],
         "seconds": [round(s["wall_clock_s"]) for s in summaries],
         "eval_seconds": [
             None if s.get("eval_wall_clock_s") is None else round(s["eval_wall_clock_s"]) for s in summaries
@@ -105,12 +108,12 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = [row(args.out, a, args.variant, args.seeds) for a in args.agents]
     seeds = _fmt(args.seeds)
     print(f"| learner ({args.variant}) | final eval, seeds {seeds} | best | training success, last 20 "
-          "| frames to 0.8 | s / run | of which eval |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|")
+          "| frames to 0.8 | new starts | s / run | of which eval |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['learner']} | {_fmt(r['final'])} | {_fmt(r['best'])} | {_fmt(r['train_last20'], 2)} "
-              f"| {_fmt(r['frames_to_0.8'])} | {statistics.median(r['seconds'])} "
-              f"| {_median(r['eval_seconds'])} |")  # fmt: skip
+              f"| {_fmt(r['frames_to_0.8'])} | {_fmt(r['new_starts'], 3)} "
+              f"| {statistics.median(r['seconds'])} | {_median(r['eval_seconds'])} |")  # fmt: skip
     with open(args.out / f"table_{args.variant}.json", "w") as f:
         json.dump(rows, f, indent=1)
     return rows

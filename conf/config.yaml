@@ -6,8 +6,8 @@ defaults:
   - train_schema
   - _self_                 # first: a group option may set keys of this file (agent=directional does)
   - adaptation: variance   # nominal | always | variance | distance | time | delayed
+  - agent: sac_directional # sac_directional (SAC steered by the directional term) | sac (the paper's) | directional
   - env: ubongo            # ubongo (MuJoCo Panda) | toy (physics-free PoseLagEnv, for smoke tests) | custom (yours)
-  - agent: sac             # sac (the paper) | directional | sac_directional
   - logger: wandb          # wandb (offline by default) | csv | none
 
 seed: 0
@@ -38,6 +38,8 @@ eval:
   every_frames: 500         # evaluate the deterministic policy every N frames (and at 0 and at the end)
   episodes: 10              # fixed start poses, the same for every strategy and seed
   seed: 1000                # seed of the eval env; independent of `seed`
+  new_starts: 40            # the final policy on this many new starts, drawn from new_seed (0: none)
+  new_seed: 7000            # never a tuning seed: the starts measure, they are not looked at to tune
   video: true               # MP4 of the final policy on the first eval start
 
 checkpoint:

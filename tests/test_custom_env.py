@@ -24,6 +24,7 @@ PENDULUM = [
     "logger=csv",
     "progress=false",
     "eval.episodes=1",
+    "eval.new_starts=2",
     "eval.every_frames=100",
     "checkpoint.every_frames=100",
 ]

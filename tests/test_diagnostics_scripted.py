@@ -16,7 +16,9 @@ from torchrl_residual.geometry import axis_angle_to_quat
 def _toy_env():
     from test_training import _toy_env as make
 
-    return make("adaptation=always", "residual.max_delta_pos=0.01", "residual.max_delta_rot=0.1")[1]
+    overrides = ("adaptation=always", "agent=sac", "residual.max_delta_pos=0.01")
+    overrides += ("residual.max_delta_rot=0.1",)
+    return make(*overrides)[1]
 
 
 def test_feedback_residual_is_the_proportional_law_on_the_goal_error():

@@ -251,6 +251,36 @@ def test_learns_the_toy_tracking_error_within_a_few_episodes(tmp_path):
     assert float(rows[-1]["train/stored_targets"]) > 0
 
 
+@pytest.mark.parametrize("scale, inserts", [(1.0, True), (-1.0, False), (0.01, False)])
+def test_the_default_learner_is_sac_steered_by_the_directional_term(tmp_path, monkeypatch, scale, inserts):
+    """The default (no agent= override) learns the toy's tracking error within a few episodes through
+    SACLoss plus the directional term; with the term's sign flipped or its gain 100 times too small the
+    same budget fails."""
+    from torchrl_residual.training import directional
+
+    plain = directional.directional_target
+
+    def scaled(error, *args, **kwargs):
+        return plain(scale * error, *args, **kwargs)
+
+    monkeypatch.setattr(directional, "directional_target", scaled)
+    summary = train(_cfg(*TOY, "total_frames=300"), tmp_path)
+    rows = _rows(tmp_path / "metrics.csv")
+    assert summary["agent"] == "sac_directional" and float(rows[-1]["train/updates"]) > 0
+    assert float(rows[0]["eval/success_rate"]) == 0.0  # the nominal misses by the bias
+    if inserts:
+        assert summary["eval/success_rate"] >= 0.8 and summary["episodes"] <= 20
+    else:
+        assert summary["best/success_rate"] <= 0.4
+
+
+def test_the_default_learner_gives_the_same_first_evaluations_for_the_same_seed(tmp_path):
+    a = train(_cfg(*TOY, "total_frames=200", "seed=2"), tmp_path / "a")
+    b = train(_cfg(*TOY, "total_frames=200", "seed=2"), tmp_path / "b")
+    assert _rows(tmp_path / "a" / "metrics.csv") == _rows(tmp_path / "b" / "metrics.csv")
+    assert a["eval/return"] == b["eval/return"] and a["agent"] == "sac_directional"
+
+
 def test_same_seed_same_run(tmp_path):
     a = train(_cfg("agent=directional", *TOY, "total_frames=200", "seed=2"), tmp_path / "a")
     b = train(_cfg("agent=directional", *TOY, "total_frames=200", "seed=2"), tmp_path / "b")
@@ -303,7 +333,8 @@ def test_bad_values_name_the_key(override, key):
 
 def test_sac_directional_config_extends_the_papers_sac():
     cfg = validate_config(_cfg("agent=sac_directional"))
-    assert cfg.agent.gamma == 0.99 and cfg.agent.lr == 3e-4 and cfg.agent.weight == 10.0
+    assert cfg.agent.gamma == 0.99 and cfg.agent.tau == 0.005 and cfg.agent.hidden == [128, 128]
+    assert cfg.agent.weight == 1000.0 and cfg.agent.lr == 1e-3 and cfg.agent.fixed_alpha
     assert cfg.agent.target.lead == 5 and math.isclose(cfg.agent.target.gain, 1.0)
     assert cfg.residual.obs_position_scale == [0.002, 0.002, 0.01]  # the lateral axes in 2 mm units
     with pytest.raises(ValueError, match=r"^agent\.weight:"):

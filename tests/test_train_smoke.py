@@ -72,7 +72,7 @@ def _check_outputs(run_dir: Path, summary: dict, frames: int):
 
 
 def test_fast_smoke_always_on_toy(tmp_path):
-    summary = train(_toy("always", "total_frames=200"), tmp_path)
+    summary = train(_toy("always", "total_frames=200", "agent=sac"), tmp_path)
     on_disk, rows = _check_outputs(tmp_path, summary, 200)
     assert on_disk["updates"] == 100  # 100 random frames first, then one update per frame
     assert on_disk["config"]["adaptation"]["name"] == "always"
@@ -195,6 +195,22 @@ def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--policy", "checkpoint", "--run", str(tmp_path), "--episodes", "1"])
     assert "checkpoint.pt" in capsys.readouterr().err
+
+
+def test_the_final_policy_is_measured_on_new_starts_with_its_binomial_spread(tmp_path, capsys):
+    from torchrl_residual.diagnostics.scripted import main
+
+    overrides = ("total_frames=200", "checkpoint.every_frames=200", "eval.new_starts=7", "eval.new_seed=11")
+    summary = train(_toy("always", *overrides), tmp_path)
+    assert summary["new/episodes"] == 7 and summary["new/seed"] == 11
+    p = summary["new/success_rate"]
+    assert p * 7 == pytest.approx(round(p * 7))  # a count of the 7 episodes
+    assert summary["new/success_std"] == pytest.approx((p * (1 - p) / 7) ** 0.5)
+    # the same starts, re-evaluated from the checkpoint, give the same rate
+    out = main(["--policy", "checkpoint", "--run", str(tmp_path), "--episodes", "7", "eval.seed=11"])
+    assert out["eval/success_rate"] == pytest.approx(p)
+    none = train(_toy("always", "total_frames=100", "eval.new_starts=0"), tmp_path / "none")
+    assert not any(k.startswith("new/") for k in none)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ from torchrl_residual.training import (
     validate_config,
 )
 from torchrl_residual.training.checkpoint import rng_state, set_rng_state
+from torchrl_residual.training.config import SACDirectionalConfig
 from torchrl_residual.training.envs import fit_nominal, make_training_env
 from torchrl_residual.training.replay import prepare_for_replay
 
@@ -126,6 +127,16 @@ def test_learn_waits_for_the_random_frames_then_updates_once_per_new_frame():
     assert learner.updates == 20 and metrics["updates"] == 20.0
     learner.learn(_batch(50, seed=2), frames=170)
     assert learner.updates == 70 and len(learner.replay) == 170
+
+
+def test_a_fixed_alpha_stays_at_its_initial_value():
+    learner = _learner(alpha_init=0.01, fixed_alpha=True, init_random_frames=0)
+    learned = _learner(alpha_init=0.01, init_random_frames=0)
+    for one in (learner, learned):
+        one.learn(_batch(100), 100)
+        assert one.updates == 100
+    assert float(learner.loss.log_alpha.detach().exp()) == pytest.approx(0.01)  # no entropy-weight loss
+    assert float(learned.loss.log_alpha.detach().exp()) != pytest.approx(0.01, rel=1e-3)
 
 
 def test_sac_modules_reject_a_batched_action_spec():
@@ -245,6 +256,7 @@ def test_load_checkpoint_rejects_missing_and_foreign_files(tmp_path):
         ("agent.buffer_size=10", "agent.buffer_size"),
         ("logger.mode=sometimes", "logger.mode"),
         ("agent.target_entropy=high", "agent.target_entropy"),
+        ("eval.new_starts=-1", "eval.new_starts"),
         ("adaptation.gate.eps=0", "adaptation.gate.eps"),
         ("+adaptation.gate.bogus=1", "adaptation.gate"),
         ("env.config.gains=wobbly", "env.config"),
@@ -256,11 +268,21 @@ def test_config_validation_names_the_key(override, key):
         validate_config(cfg)
 
 
-def test_default_config_is_valid_and_matches_the_paper():
+def test_the_default_learner_is_sac_steered_by_the_directional_term():
     cfg = validate_config(_cfg())
+    assert cfg.adaptation.name == "variance" and cfg.agent.name == "sac_directional"
+    assert cfg.agent.weight == 1000.0 and cfg.agent.fixed_alpha and cfg.agent.alpha_init == 0.001
+    assert cfg.agent.init_scale == 0.1 and cfg.agent.init_random_frames == 0 and cfg.agent.lr == 1e-3
+    assert cfg.eval.new_starts == 40 and cfg.eval.new_seed == 7000
+    assert cfg.agent == SACDirectionalConfig()  # the YAML and the dataclass defaults agree
+
+
+def test_agent_sac_matches_the_paper():
+    cfg = validate_config(_cfg("agent=sac"))
     assert cfg.adaptation.name == "variance" and cfg.env.name == "ubongo"
     assert cfg.total_frames == 6000 and cfg.promp.num_basis == 10
     assert cfg.agent == SACConfig()  # the YAML and the dataclass defaults agree
+    assert not cfg.agent.fixed_alpha
     assert cfg.agent.hidden == [128, 128] and cfg.agent.batch_size == 100 and cfg.agent.lr == 3e-4
     assert cfg.agent.init_random_frames == 100 and cfg.agent.gamma == 0.99
     assert cfg.logger.backend == "wandb" and cfg.logger.mode == "offline"
@@ -273,7 +295,7 @@ def test_sac_yaml_holds_the_papers_keys_only():
 
     yaml_keys = set(OmegaConf.load(ROOT / "conf" / "agent" / "sac.yaml").keys()) - {"defaults"}
     assert yaml_keys == {f.name for f in fields(SACConfig)}
-    assert len(yaml_keys) <= 14
+    assert len(yaml_keys) <= 15
 
 
 def test_a_plain_mapping_takes_the_defaults_and_unknown_keys_are_named():

@@ -13,15 +13,14 @@ runs count too), grouped by learner (``agent``) and strategy (``adaptation``). I
 * ``fig7_best.png``: the best strategy of each learner (by final eval success) overlaid;
 * ``strip_<learner>.png``: five frames of the first eval start under the nominal and under the learner's
   best strategy (the paper's Figs. 4 and 5), from the ``final_policy.mp4`` of their first seeds;
-* ``promp.png``: the ProMP figure (the paper's Fig. 3) of the first run that drew one;
-* ``cover.png``: the scene beside each learner's eval success over frames under the variance gate;
+* ``promp.png`` (the paper's Fig. 3, of the first run that drew one) and ``cover.png`` (the scene beside each
+  learner's eval success over frames under the variance gate);
 * with ``--ablation KEY`` (a study made with ``--sweep KEY=...``): ``ablation_<KEY>.png`` and ``.md``, the
   final eval and the last 20 training episodes' success against ``KEY``'s value, and the gate's opening step;
 * ``results.md``: one table per learner, mean +- std over seeds of the final and best eval success, the
-  training-episode success over the last 20 episodes, steps to success, return and seconds per run; then
-  one row per run (:func:`seed_rows`).
-
-Episode curves are smoothed per seed with a running mean over ``--window`` episodes (10) before averaging.
+  training-episode success over the last 20 episodes, the success on new starts, steps to success, return
+  and seconds per run; then one row per run (:func:`seed_rows`). Episode curves are smoothed per seed with
+  a running mean over ``--window`` episodes (10) before averaging.
 """
 
 from __future__ import annotations
@@ -44,11 +43,8 @@ from torchrl_residual.argtypes import at_least  # noqa: E402
 
 __all__ = ["Run", "load_runs", "table_rows", "seed_rows", "write_report", "main"]
 
-PANELS = (
-    ("return", "average reward per episode"),
-    ("steps", "steps until success"),
-    ("success", "success rate"),
-)
+PANELS = (("return", "average reward per episode"), ("steps", "steps until success"),
+          ("success", "success rate"))  # fmt: skip
 #: The nominal's evaluation metric drawn in each training-episode panel.
 NOMINAL_KEYS = {"return": "eval/return", "steps": "eval/steps_to_success", "success": "eval/success_rate"}
 EVAL_PANELS = (("eval/return", "eval return"), ("eval/steps_to_success", "eval steps to success"),
@@ -122,12 +118,14 @@ def table_rows(strategies: dict[str, list[Run]]) -> list[dict]:
     for strategy, runs in sorted(strategies.items()):
         s = [r.summary for r in runs]
         last20 = [r.summary.get("train/success_last20") for r in runs]
+        new = [r.summary.get("new/success_rate") for r in runs]
         rows.append({
             "strategy": strategy,
             "seeds": len(runs),
             "final": _mean_std([x["eval/success_rate"] for x in s]),
             "best": _mean_std([x["best/success_rate"] for x in s]),
             "train_last20": None if None in last20 else _mean_std(last20),
+            "new": None if None in new else _mean_std(new),
             "steps": _mean_std([x["eval/steps_to_success"] for x in s]),
             "return": _mean_std([x["eval/return"] for x in s]),
             "seconds": _mean_std([x["wall_clock_s"] for x in s]),
@@ -155,6 +153,7 @@ def seed_rows(runs: list[Run]) -> list[dict]:
             "episode0_success": success[0] if trained else None,
             "success_first10": statistics.fmean(success[:10]) if trained else None,
             "gate_open_step": run.summary.get("eval/gate_open_step"),
+            "new": run.summary.get("new/success_rate"), "new_std": run.summary.get("new/success_std"),
         })  # fmt: skip
     return rows
 
@@ -166,14 +165,16 @@ def _value(value, fmt: str = "{:.2f}") -> str:
 def _seed_lines(agent: str, strategies: dict[str, list[Run]]) -> list[str]:
     lines = [f"Per run ({agent}):", "",
              "| strategy | seed | final eval | best | training success, last 20 | training return, last 20 | "
-             "first successful episode | episode 0 succeeds | success, first 10 | gate opens at step |",
-             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "first successful episode | episode 0 succeeds | success, first 10 | gate opens at step | "
+             "new starts (+- binomial std) |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for strategy, runs in sorted(strategies.items()):
         for r in seed_rows(runs):
             cells = [strategy, r["seed"], _value(r["final"], "{:.1f}"), _value(r["best"], "{:.1f}"),
                      _value(r["train_success_last20"]), _value(r["train_return_last20"], "{:.1f}"),
                      _value(r["first_success"], "{}"), _value(r["episode0_success"], "{:.0f}"),
-                     _value(r["success_first10"], "{:.1f}"), _value(r["gate_open_step"], "{:g}")]  # fmt: skip
+                     _value(r["success_first10"], "{:.1f}"), _value(r["gate_open_step"], "{:g}"),
+                     "-" if r["new"] is None else f"{r['new']:.3f} +- {r['new_std']:.3f}"]  # fmt: skip
             lines.append("| " + " | ".join(str(c) for c in cells) + " |")
     return [*lines, ""]
 
@@ -377,12 +378,12 @@ def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dic
                 lines_strip = [f"![{agent}: nominal and {top}](strip_{agent}.png)", ""]
         lines += [f"## {agent}", "", f"![{agent}](fig7_{agent}.png)", "", f"![{agent}](eval_{agent}.png)", "",
                   *lines_strip,
-                  "| strategy | seeds | final eval success | best | training success, last 20 | eval steps | "
-                  "eval return | s / run |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "| strategy | seeds | final eval success | best | training success, last 20 | new starts | "
+                  "eval steps | eval return | s / run |", "|---" * 9 + "|"]  # fmt: skip
         for r in rows:
             lines.append(f"| {r['strategy']} | {r['seeds']} | {_cell(r['final'])} | {_cell(r['best'])} | "
-                         f"{_cell(r['train_last20'])} | {_cell(r['steps'])} | {_cell(r['return'])} | "
-                         f"{_cell(r['seconds'])} |")  # fmt: skip
+                         f"{_cell(r['train_last20'])} | {_cell(r['new'])} | {_cell(r['steps'])} | "
+                         f"{_cell(r['return'])} | {_cell(r['seconds'])} |")  # fmt: skip
         lines += ["", *_seed_lines(agent, {k: v for k, v in strategies.items() if k != "nominal"})]
     if best:
         _figure(best, out / "fig7_best.png", "best strategy of each learner", window, False)

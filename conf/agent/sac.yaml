@@ -4,6 +4,7 @@ hidden: [128, 128]          # actor and critics: 2 x 128 ReLU
 gamma: 0.99
 tau: 0.005                  # Polyak factor of the target critics
 alpha_init: 1.0             # learned entropy weight, initial value
+fixed_alpha: false          # true: alpha stays alpha_init
 lr: 3.0e-4                  # Adam: actor, critics and entropy weight
 batch_size: 100
 buffer_size: 20000         # replay capacity; total_frames must fit (every transition of a run is kept)

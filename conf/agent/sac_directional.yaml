@@ -1,13 +1,19 @@
 # @package _global_
-# The paper's SAC with the directional term weight * ||tanh(loc(s)) - a*(s)||^2 in the actor loss
-# (training.sac.SACDirectionalLearner). Schema and checks: training.config.SACDirectionalConfig.
+# The default learner: the paper's SAC (TorchRL's SACLoss) with the directional term
+# weight * ||tanh(loc(s)) - a*(s)||^2 in the actor loss (training.sac.SACDirectionalLearner), its exploration
+# bounded to a small fixed entropy weight. Schema and checks: training.config.SACDirectionalConfig.
 defaults:
   - /agent/sac@agent
   - _self_
 
 agent:
   name: sac_directional
-  weight: 10.0              # lambda
+  weight: 1000.0            # lambda: the term dominates the actor's loss (the critic's action gradient is noise here)
+  lr: 1.0e-3                # Adam: actor, critics
+  alpha_init: 0.001         # the entropy weight, fixed: a learned one grows ~75x in a run and widens the std
+  fixed_alpha: true
+  init_scale: 0.1           # the policy's initial std (before the tanh), as the directional learner's noise
+  init_random_frames: 0     # the policy acts from the first frame (its mean starts at the zero residual)
   target:
     reference: interest_goal
     lead: 5

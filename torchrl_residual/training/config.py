@@ -117,6 +117,9 @@ class EvalConfig:
 
     every_frames: int = bounded(500, ge=1)
     episodes: int = bounded(10, ge=1)
+    # the final policy on new starts, drawn from new_seed (no tuning looks at them): the run's result
+    new_starts: int = bounded(40, ge=0)  # 0: none
+    new_seed: int = bounded(7000, ge=0)
     seed: int = bounded(1000, ge=0)
     video: bool = True  # MP4 of the final policy on the first eval start
 
@@ -203,6 +206,7 @@ class SACConfig:
     gamma: float = bounded(0.99, ge=0.0, lt=1.0)
     tau: float = bounded(0.005, gt=0.0, le=1.0)  # Polyak factor of the target critics
     alpha_init: float = bounded(1.0, gt=0.0)
+    fixed_alpha: bool = False  # keep alpha at alpha_init (no entropy-weight loss)
     lr: float = bounded(3e-4, gt=0.0)  # Adam, actor, critics and entropy weight
     batch_size: int = bounded(100, ge=1)
     buffer_size: int = bounded(20_000, ge=1)  # replay capacity; a run's total_frames must fit in it
@@ -275,10 +279,17 @@ class DirectionalConfig:
 
 @dataclass
 class SACDirectionalConfig(SACConfig):
-    """The paper's SAC with the directional term ``weight ||tanh(loc(s)) - a*(s)||^2`` in the actor loss."""
+    """The paper's SAC with the directional term ``weight ||tanh(loc(s)) - a*(s)||^2`` in the actor loss, the
+    default learner: the term dominates (the critic's action gradient carries little here) and exploration is
+    bounded to a fixed small entropy weight and the directional learner's noise level."""
 
     name: str = "sac_directional"
-    weight: float = bounded(10.0, ge=0.0)  # lambda
+    weight: float = bounded(1000.0, ge=0.0)  # lambda
+    lr: float = bounded(1e-3, gt=0.0)
+    alpha_init: float = bounded(0.001, gt=0.0)
+    fixed_alpha: bool = True
+    init_scale: float = bounded(0.1, gt=1e-4)
+    init_random_frames: int = bounded(0, ge=0)
     target: TargetConfig = field(default_factory=TargetConfig)
 
 

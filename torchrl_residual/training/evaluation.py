@@ -20,7 +20,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase, StepCounter
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-__all__ = ["EVAL_KEYS", "evaluate", "episode_limit", "zero_residual_policy", "episode_metrics"]
+__all__ = ["EVAL_KEYS", "evaluate", "episode_limit", "zero_residual_policy", "episode_metrics", "new_starts"]
 
 #: The metrics of one evaluation (averages over its episodes).
 EVAL_KEYS = ("eval/success_rate", "eval/steps_to_success", "eval/return")
@@ -67,6 +67,21 @@ def episode_metrics(rollout: TensorDictBase, limit: int) -> dict[str, float]:
     final = rollout.get(("next", "interest_pose"), None)
     if final is not None:  # the interest object's last pose in T [7], for failure analysis
         out["final_interest_pose"] = final.reshape(-1, final.shape[-1])[-1].tolist()
+    return out
+
+
+def new_starts(env: EnvBase, policy: Callable, episodes: int, seed: int) -> dict:
+    """The final policy on ``episodes`` new starts of ``seed``: success rate with its binomial standard
+    error ``sqrt(p (1 - p) / n)``, the episodes' count, and how the failures ended (``rim`` / ``stall``,
+    :func:`~torchrl_residual.diagnostics.modes.failure_modes`, for envs that report the interest pose)."""
+    from torchrl_residual.diagnostics.modes import failure_modes
+
+    metrics = evaluate(env, policy, episodes, seed)
+    p, n = metrics["eval/success_rate"], episodes
+    out = {"new/success_rate": p, "new/success_std": (p * (1.0 - p) / n) ** 0.5, "new/episodes": n,
+           "new/seed": seed}  # fmt: skip
+    if any("final_interest_pose" in e for e in metrics["episodes"]):
+        out["new/modes"] = failure_modes(metrics["episodes"])
     return out
 
 

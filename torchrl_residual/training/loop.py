@@ -35,7 +35,7 @@ from .checkpoint import (
 from .config import TrainConfig, to_dict
 from .devices import on_device
 from .envs import NominalModel, fit_nominal, make_training_env
-from .evaluation import EVAL_KEYS, evaluate, zero_residual_policy
+from .evaluation import EVAL_KEYS, evaluate, new_starts, zero_residual_policy
 from .learners import make_learner
 from .logging import MetricsHistory, RunMedia, make_logger, plot_learning_curves, plot_promp, write_summary
 from .resume import override_keys, resumed_config
@@ -167,9 +167,12 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
     except Exception as err:  # rendering is optional; a run's results must not be lost to it
         log.warning("video skipped: %s", err)
         video = None
+    ev = cfg.eval
+    new = new_starts(eval_env, policy, ev.new_starts, ev.new_seed) if ev.new_starts else {}
     summary = {
         **{k: final[k] for k in EVAL_KEYS},
         "eval/episodes": cfg.eval.episodes,
+        **new,
         "best/success_rate": max(history.series("eval/success_rate")[1], default=final["eval/success_rate"]),
         "eval/gate_open_step": _median_open_step(final.get("episodes", [])),
         **extra,

@@ -105,7 +105,7 @@ def make_loss(cfg: SACConfig, actor: ProbabilisticActor, qvalue: ValueOperator) 
         num_qvalue_nets=2,
         loss_function="l2",
         alpha_init=cfg.alpha_init,
-        fixed_alpha=False,
+        fixed_alpha=cfg.fixed_alpha,
         target_entropy=cfg.target_entropy if cfg.target_entropy == "auto" else float(cfg.target_entropy),
         delay_qvalue=True,
     )
