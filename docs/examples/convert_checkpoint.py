@@ -25,6 +25,7 @@ from tensordict import TensorDictBase
 from torchrl_residual.training.checkpoint import (
     load_checkpoint,
     numpy_state_to_plain,
+    python_state_to_plain,
     save_checkpoint,
     tensordict_to_plain,
 )
@@ -36,8 +37,7 @@ def convert(state: dict) -> dict:
     if isinstance(rng["numpy"], tuple):
         rng["numpy"] = numpy_state_to_plain(rng["numpy"])
     if isinstance(rng["python"], tuple):
-        version, words, gauss = rng["python"]
-        rng["python"] = {"version": version, "state": list(words), "gauss": gauss}
+        rng["python"] = python_state_to_plain(rng["python"])
     env_rng = state.get("env_rng")
     if env_rng is not None and isinstance(env_rng.get("numpy"), tuple):
         env_rng = {**env_rng, "numpy": numpy_state_to_plain(env_rng["numpy"])}

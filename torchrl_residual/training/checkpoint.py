@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import io
 import os
-import pickle
 import random
 import tempfile
 from pathlib import Path
@@ -48,6 +47,7 @@ __all__ = [
     "tensordict_from_plain",
     "numpy_state_to_plain",
     "numpy_state_from_plain",
+    "python_state_to_plain",
 ]
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -78,13 +78,18 @@ def numpy_state_from_plain(state: dict[str, Any]) -> tuple:
     return state["name"], key, state["pos"], state["has_gauss"], state["cached_gaussian"]
 
 
+def python_state_to_plain(state: tuple) -> dict[str, Any]:
+    """Python's ``random.getstate()`` tuple (version, 625 ints, None or a float) as plain numbers."""
+    version, words, gauss = state
+    return {"version": version, "state": list(words), "gauss": gauss}
+
+
 def rng_state() -> dict[str, Any]:
     """RNG states of torch (CPU), NumPy's global generator and Python's ``random``, as tensors and numbers."""
-    version, words, gauss = random.getstate()  # 3, 625 ints, None or a float
     return {
         "torch": torch.get_rng_state(),
         "numpy": numpy_state_to_plain(np.random.get_state()),
-        "python": {"version": version, "state": list(words), "gauss": gauss},
+        "python": python_state_to_plain(random.getstate()),
     }
 
 
@@ -201,14 +206,21 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 def _load_weights_only(source, path: Path) -> Any:
     try:
         return torch.load(source, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as err:
-        refused = [line for line in str(err).splitlines() if "GLOBAL" in line]
-        if not refused:  # not a pickle at all
-            raise UsageError(f"resume: {str(path)!r} is not a readable checkpoint ({err})") from None
-        # weights-only refused a global (a class or function the file names): nothing of it ran
-        raise UsageError(
-            f"resume: {str(path)!r} holds objects other than tensors and plain containers; it was refused "
-            f"without running any of its code ({refused[0].strip()})"
-        ) from None
-    except Exception as err:  # a truncated or foreign file
+    except Exception as err:
+        unsafe = _unsafe_globals(source)
+        if unsafe:  # the classes or functions the file names; weights-only ran none of them
+            raise UsageError(
+                f"resume: {str(path)!r} holds objects other than tensors and plain containers; it was "
+                f"refused without running any of its code ({', '.join(unsafe)})"
+            ) from None
         raise UsageError(f"resume: {str(path)!r} is not a readable checkpoint ({err})") from err
+
+
+def _unsafe_globals(source) -> list[str]:
+    """The globals a checkpoint's pickle names beyond weights-only's allowlist (read, never called)."""
+    if hasattr(source, "seek"):
+        source.seek(0)
+    try:
+        return torch.serialization.get_unsafe_globals_in_checkpoint(source)
+    except Exception:  # not a torch.save file at all
+        return []
