@@ -18,6 +18,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from torchrl_residual.training import EVAL_KEYS, train
+from torchrl_residual.training.loop import PHASES
 
 ROOT = Path(__file__).resolve().parents[1]
 CONF = str(ROOT / "conf")
@@ -68,6 +69,12 @@ def _check_outputs(run_dir: Path, summary: dict, frames: int):
     rows = _rows(run_dir / "metrics.csv")
     assert int(float(rows[0]["frames"])) == 0 and int(float(rows[-1]["frames"])) == frames
     assert (run_dir / "learning_curves.png").stat().st_size > 1000
+    # the run's wall seconds split by phase: every phase reported, the in-loop ones within the loop's time
+    phases = {p: on_disk[f"time/{p}_s"] for p in PHASES}
+    assert all(v >= 0.0 for v in phases.values()), phases
+    inside = ("build", "collect", "learn", "eval", "checkpoint")
+    assert sum(phases[p] for p in inside) <= on_disk["wall_clock_s"] + 1e-6
+    assert phases["eval"] == pytest.approx(on_disk.get("eval_wall_clock_s", phases["eval"]))
     return on_disk, rows
 
 

@@ -72,14 +72,14 @@ def episode_metrics(rollout: TensorDictBase, limit: int) -> dict[str, float]:
 
 def new_starts(env: EnvBase, policy: Callable, episodes: int, seed: int) -> dict:
     """The final policy on ``episodes`` new starts of ``seed``: success rate with its binomial standard
-    error ``sqrt(p (1 - p) / n)``, the episodes' count, and how the failures ended (``rim`` / ``stall``,
+    error ``sqrt(p (1 - p) / n)``, the episodes' count, their mean steps to success, and how the failures ended (``rim`` / ``stall``,
     :func:`~torchrl_residual.diagnostics.modes.failure_modes`, for envs that report the interest pose)."""
     from torchrl_residual.diagnostics.modes import failure_modes
 
     metrics = evaluate(env, policy, episodes, seed)
     p, n = metrics["eval/success_rate"], episodes
     out = {"new/success_rate": p, "new/success_std": (p * (1.0 - p) / n) ** 0.5, "new/episodes": n,
-           "new/seed": seed}  # fmt: skip
+           "new/seed": seed, "new/steps_to_success": metrics["eval/steps_to_success"]}  # fmt: skip
     if any("final_interest_pose" in e for e in metrics["episodes"]):
         out["new/modes"] = failure_modes(metrics["episodes"])
     return out

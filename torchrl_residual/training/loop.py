@@ -8,6 +8,7 @@ skips learning and runs the same evaluation, the paper's red dashed line.
 
 from __future__ import annotations
 
+import collections
 import logging as _pylogging
 import math
 import random
@@ -145,10 +146,16 @@ def _median_open_step(episodes: list[dict]) -> float | None:
     return float(np.median(steps)) if steps else None
 
 
+#: The phases of a run whose wall seconds ``summary.json`` reports as ``time/<phase>_s``.
+PHASES = ("build", "collect", "learn", "eval", "checkpoint", "figures", "video", "new_starts")
+
+
 def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dict, nominal, policy, eval_env,
-            extra: dict, media: RunMedia) -> dict:  # fmt: skip
-    """The run's figures, video and ``summary.json``; figures and video also go to the logger's run."""
+            extra: dict, media: RunMedia, seconds: collections.Counter) -> dict:  # fmt: skip
+    """The run's figures, video and ``summary.json``; figures and video also go to the logger's run.
+    ``seconds`` (wall seconds per phase so far) gets the finish's own phases."""
     step = int(extra["frames"])
+    t = time.perf_counter()
     curves = plot_learning_curves(
         history, run_dir / "learning_curves.png", title=f"{cfg.adaptation.name}, seed {cfg.seed}"
     )
@@ -162,13 +169,18 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
             )
         except Exception as err:  # a figure must not lose a run's results
             log.warning("ProMP figure skipped: %s", err)
+    seconds["figures"] += time.perf_counter() - t
+    t = time.perf_counter()
     try:
         video = _record_video(cfg, nominal, policy, media, step)
     except Exception as err:  # rendering is optional; a run's results must not be lost to it
         log.warning("video skipped: %s", err)
         video = None
+    seconds["video"] += time.perf_counter() - t
+    t = time.perf_counter()
     ev = cfg.eval
     new = new_starts(eval_env, policy, ev.new_starts, ev.new_seed) if ev.new_starts else {}
+    seconds["new_starts"] += time.perf_counter() - t
     summary = {
         **{k: final[k] for k in EVAL_KEYS},
         "eval/episodes": cfg.eval.episodes,
@@ -182,6 +194,7 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
         "num_basis": None if nominal is None else nominal.num_basis,
         "basis_scores": None if nominal is None else nominal.basis_scores,
         "video": None if video is None else video.name,
+        **{f"time/{phase}_s": seconds[phase] for phase in PHASES},
         "config": to_dict(cfg),
     }
     write_summary(run_dir / "summary.json", summary)
@@ -206,6 +219,7 @@ def train(
         the summary written to ``summary.json``.
     """
     t_start = time.perf_counter()
+    seconds: collections.Counter = collections.Counter()  # wall seconds per phase (PHASES)
     cfg = validate_config(cfg)
     run_dir = Path(run_dir)
     state = None
@@ -229,6 +243,7 @@ def train(
     history = MetricsHistory(run_dir / "metrics.csv")
     episode_log = MetricsHistory(run_dir / "episodes.csv")
     exp_name = f"{cfg.adaptation.name}_seed{cfg.seed}"
+    seconds["build"] = time.perf_counter() - t_start
 
     if not cfg.adaptation.learn:  # the nominal: the same evaluation, no learning
         logger = make_logger(cfg, run_dir, exp_name)
@@ -238,13 +253,15 @@ def train(
         _log(logger, {k: final[k] for k in EVAL_KEYS}, 0)
         env.close(raise_if_closed=False)
         extra = {"frames": 0, "episodes": 0, "wall_clock_s": time.perf_counter() - t_start}
+        seconds["eval"] = extra["wall_clock_s"] - seconds["build"]
         summary = _finish(
-            cfg, run_dir, history, final, nominal, policy, eval_env, extra, RunMedia(run_dir, logger)
+            cfg, run_dir, history, final, nominal, policy, eval_env, extra, RunMedia(run_dir, logger), seconds
         )
         eval_env.close(raise_if_closed=False)
         return summary
 
     # ---- learner; resume if asked
+    t_build = time.perf_counter()
     learner = make_learner(cfg, env)
     # the envs step on the CPU; the learner's policies act from cfg.device (one transfer, OnDevice)
     behaviour, deterministic = (
@@ -267,14 +284,13 @@ def train(
     logger = make_logger(cfg, run_dir, exp_name, run_id=logger_id)
     if logger_id is None and logger is not None and hasattr(logger, "experiment"):
         logger_id = getattr(logger.experiment, "id", None)
+    seconds["build"] += time.perf_counter() - t_build
     last_train: dict[str, float] = {}
-    eval_seconds = 0.0  # this process's time in evaluate_now
 
     def evaluate_now() -> dict:
-        nonlocal eval_seconds
         t_eval = time.perf_counter()
         metrics = evaluate(eval_env, deterministic, ev.episodes, ev.seed)
-        eval_seconds += time.perf_counter() - t_eval
+        seconds["eval"] += time.perf_counter() - t_eval
         history.append(
             {"frames": frames, "episodes": episodes, **{k: metrics[k] for k in EVAL_KEYS}, **last_train}
         )
@@ -282,6 +298,7 @@ def train(
         return metrics
 
     def checkpoint_now() -> None:
+        t_ckpt = time.perf_counter()
         plot_learning_curves(history, run_dir / "learning_curves.png", title=exp_name)  # the curve so far
         state = {
             "learner": learner.state_dict(keep_replay=ck.keep_replay),
@@ -297,6 +314,7 @@ def train(
             "config": to_dict(cfg),
         }
         save_checkpoint(ckpt_path, state)
+        seconds["checkpoint"] += time.perf_counter() - t_ckpt
 
     final = None
     if frames >= next_eval:
@@ -308,6 +326,7 @@ def train(
 
     # ---- loop: collect, learn, log, evaluate, checkpoint
     if remaining > 0:
+        t_collect = time.perf_counter()
         collector = Collector(
             env,
             behaviour,
@@ -319,11 +338,14 @@ def train(
         if state is not None:  # after the collector's set-up, which calls the policy once (its noise draws)
             set_rng_state(state["rng"])
         for data in collector:
+            t_learn = time.perf_counter()
+            seconds["collect"] += t_learn - t_collect  # the collector's set-up and this batch
             _refuse_non_finite(data, frames)
             finished = tracker.add(data, frames)
             frames += data.numel()
             train_metrics = {f"train/{k}": v for k, v in learner.learn(data, frames).items()}
             collector.update_policy_weights_()
+            seconds["learn"] += time.perf_counter() - t_learn
 
             episodes += len(finished)
             train_metrics["train/beta_mean"] = float(data["beta"].float().mean())
@@ -348,6 +370,7 @@ def train(
                     success=f"{tracker.success_rate(10):.2f}",
                     eval=f"{history.rows[-1]['eval/success_rate']:.2f}",
                 )
+            t_collect = time.perf_counter()
             if frames >= total:
                 break
         collector.shutdown()
@@ -362,13 +385,13 @@ def train(
         "train/success_last20": tracker.success_rate(20),
         "unstable_episodes": int(sum(r["unstable"] for r in episode_log.rows)),
         "wall_clock_s": time.perf_counter() - t_start,
-        "eval_wall_clock_s": eval_seconds,
+        "eval_wall_clock_s": seconds["eval"],
     }
     extra.update(
         {k.removeprefix("train/"): v for k, v in last_train.items() if k in ("train/alpha", "train/updates")}
     )
     media = RunMedia(run_dir, logger)
-    summary = _finish(cfg, run_dir, history, final, nominal, deterministic, eval_env, extra, media)
+    summary = _finish(cfg, run_dir, history, final, nominal, deterministic, eval_env, extra, media, seconds)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):
         logger.experiment.finish()
     eval_env.close(raise_if_closed=False)
