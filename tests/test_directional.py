@@ -13,12 +13,7 @@ from torchrl.data import Bounded
 from torchrl_residual.geometry import axis_angle_to_quat
 from torchrl_residual.training import load_checkpoint, train, validate_config
 from torchrl_residual.training.config import SACDirectionalConfig, TargetConfig
-from torchrl_residual.training.directional import (
-    DirectionalTargets,
-    aligned_error,
-    directional_target,
-    pose_error,
-)
+from torchrl_residual.training.directional import DirectionalTargets, directional_target, pose_error
 from torchrl_residual.training.sac import SACDirectionalLearner
 
 IDENTITY_Q = torch.tensor([1.0, 0, 0, 0])
@@ -146,55 +141,6 @@ def test_the_error_is_the_interest_objects_to_its_goal_or_the_end_effectors():
     corrected = store.episode_error(episode)
     torch.testing.assert_close(corrected[:, :3], torch.tensor([[-0.004, 0, -0.02], [-0.002, 0, -0.01]]))
     torch.testing.assert_close(corrected[:, 3:], torch.tensor([[0, 0, -math.pi / 2]] * 2))
-
-
-def test_above_the_rim_the_z_reference_rises_with_the_lateral_error():
-    rim, c, margin = 0.07, 0.0015, 0.01
-    # lateral error 0, c, 1.5 c, 2 c, 3 c at 100 mm above the goal; 3 c at the rim's height and inside
-    error = torch.tensor(
-        [[0.0, 0, -0.1], [c, 0, -0.1], [0, -1.5 * c, -0.1], [1.2 * c, 1.6 * c, -0.1], [3 * c, 0, -0.1],
-         [3 * c, 0, -rim], [3 * c, 0, -(rim - c)], [3 * c, 0, -(rim - 1.01 * c)], [3 * c, 0, -0.03]]
-    )  # fmt: skip
-    error = torch.cat([error, torch.full((len(error), 3), 0.02)], -1)  # [9, 6], rotations untouched
-    out = aligned_error(error, rim, c, margin)
-    raised = rim + margin  # 80 mm above the goal at full weight
-    expected_z = [-0.1, -0.1, -0.1 + 0.5 * raised, -0.1 + raised, -0.1 + raised, -rim + raised,
-                  -(rim - c) + raised, -(rim - 1.01 * c), -0.03]  # fmt: skip
-    torch.testing.assert_close(out[:, 2], torch.tensor(expected_z))
-    torch.testing.assert_close(out[:, [0, 1, 3, 4, 5]], error[:, [0, 1, 3, 4, 5]])
-
-
-def test_the_aligned_reference_needs_a_tolerance_and_the_envs_rim():
-    episode = TensorDict(
-        {
-            "interest_pose": _pose([0.006, 0.0, 0.1]).unsqueeze(0),
-            "ee_pose": _pose([0.006, 0.0, 0.2]).unsqueeze(0),
-            "nominal_pose": _pose([0.0, 0.0, 0.2]).unsqueeze(0),
-            "next": {k: _pose([0.006, 0.0, 0.1]).unsqueeze(0) for k in ("interest_pose", "ee_pose")},
-        },
-        [1],
-    )
-    goal, ee_goal = _pose([0, 0, 0]), _pose([0, 0, 0.1])
-
-    def z_error(rim_height, **target):
-        cfg = TargetConfig(interest_offset="none", **target)
-        store = DirectionalTargets(cfg, MAX_DELTA, goal, ee_goal, rim_height=rim_height)
-        return store.episode_error(episode)[:, 2]  # [2]: before the step and after it
-
-    aligned = z_error(0.07, align_tolerance=0.0015)  # 6 mm off, 100 mm above: the reference 80 mm above
-    torch.testing.assert_close(aligned, torch.tensor([-0.02, -0.02]))
-    torch.testing.assert_close(
-        z_error(0.07, align_tolerance=0.0015, align_margin=0.0), torch.tensor([-0.03] * 2)
-    )
-    torch.testing.assert_close(z_error(0.07), torch.tensor([-0.1, -0.1]))  # align_tolerance=None: the goal
-    torch.testing.assert_close(z_error(None, align_tolerance=0.0015), torch.tensor([-0.1, -0.1]))  # no pocket
-
-
-def test_the_default_task_reports_its_rim_height():
-    from torchrl_residual.envs.layout import SceneConfig
-
-    assert math.isclose(SceneConfig().rim_height, 0.07)  # two cubes of 35 mm
-    assert math.isclose(SceneConfig(cube_size=0.03).rim_height, 0.06)
 
 
 def test_targets_are_stored_per_finished_episode_across_collector_batches():
@@ -375,8 +321,6 @@ def test_resume_continues_the_learner_and_its_targets(tmp_path):
         ("agent.target.reference=goal", "agent.target.reference"),
         ("agent.target.keep_episodes=0", "agent.target.keep_episodes"),
         ("agent.target.interest_offset=yes", "agent.target.interest_offset"),
-        ("agent.target.align_tolerance=0", "agent.target.align_tolerance"),
-        ("agent.target.align_margin=-0.01", "agent.target.align_margin"),
         ("agent.noise=-0.1", "agent.noise"),
         ("agent.hidden=[]", "agent.hidden"),
         ("agent.lr=0", "agent.lr"),
@@ -392,7 +336,6 @@ def test_sac_directional_config_extends_the_papers_sac():
     assert cfg.agent.gamma == 0.99 and cfg.agent.tau == 0.005 and cfg.agent.hidden == [128, 128]
     assert cfg.agent.weight == 1000.0 and cfg.agent.lr == 1e-3 and cfg.agent.fixed_alpha
     assert cfg.agent.target.lead == 5 and math.isclose(cfg.agent.target.gain, 1.0)
-    assert cfg.agent.target.align_tolerance == 0.0015 and cfg.agent.target.align_margin == 0.01
     assert cfg.residual.obs_position_scale == [0.002, 0.002, 0.01]  # the lateral axes in 2 mm units
     with pytest.raises(ValueError, match=r"^agent\.weight:"):
         validate_config(_cfg("agent=sac_directional", "agent.weight=-1"))

@@ -16,8 +16,6 @@ agent:
     response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]  # pose change 5 steps after a set-point step, per axis
     keep_episodes: 60
     interest_offset: from_reward  # fit the interest object's unobserved offset (a grasp error) to the rewards | none
-    align_tolerance: null     # align before descent (the default learner: 0.0015) | metres
-    align_margin: 0.01
 
 # the lateral position in units of 2 mm: a few-mm lateral offset decides the insertion, and in cm it is an
 # input difference the policy does not resolve

@@ -21,8 +21,6 @@ agent:
     response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]
     keep_episodes: 60
     interest_offset: from_reward  # fit the interest object's unobserved offset (a grasp error) to the rewards | none
-    align_tolerance: 0.0015  # align before descent: above the rim, z waits while laterally off by more (the clearance) | null
-    align_margin: 0.01       # metres above the rim: the raised z reference
 
 residual:
   obs_position_scale: [0.002, 0.002, 0.01]

@@ -46,7 +46,6 @@ class UbongoEnv(EnvBase):
     Attributes:
         grasp_pose: the *assumed* grasp ``X_IE`` (float32 ``[7]``), what a nominal must use.
         goal_pose: the inserted pose of I in T (float32 ``[7]``, the identity).
-        rim_height: the pocket's rim above the goal (metres, 0.07: two cubes).
         start_region: the :class:`StartRegion` the red shape starts in.
         task: the composer task; ``composer_env``: the composer environment.
 
@@ -128,11 +127,6 @@ class UbongoEnv(EnvBase):
     @property
     def goal_pose(self) -> torch.Tensor:
         return GOAL_POSE.to(dtype=torch.float32, device=self.device)
-
-    @property
-    def rim_height(self) -> float:
-        """Height of the pocket's rim above the goal (metres): the inserted interest frame is T's origin."""
-        return float(self.config.scene.rim_height)
 
     def interest_reward(self, interest_pose: torch.Tensor) -> torch.Tensor:
         """The reward ``[*B]`` of true interest poses ``[*B, 7]`` in T: the task's

@@ -181,12 +181,6 @@ class SceneConfig:
         return next(c for c in self.red_cells if c[2] == top)
 
     @property
-    def rim_height(self) -> float:
-        """Height of the pocket's rim (the walls' top) above T's origin: the blue and green shapes' top."""
-        walls = set(POLYCUBES[self.blue_shape]) | set(POLYCUBES[self.green_shape])
-        return (max(k for _, _, k in walls) + 1) * self.cube_size
-
-    @property
     def plate_top(self) -> float:
         """World ``z`` of the plate's top face, i.e. of T's origin."""
         return self.plate_thickness

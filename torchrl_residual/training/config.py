@@ -250,11 +250,6 @@ class TargetConfig:
     keep_episodes: int = bounded(60, ge=1)  # the targets of the last N episodes are regressed on
     # from_reward: the interest object's unobserved offset (a grasp error) fit to the rewards | none
     interest_offset: str = one_of("from_reward", ("from_reward", "none"))
-    # align before descent (directional.aligned_error): above the pocket's rim, the z reference rises while
-    # the object is laterally off by more than this (metres; the clearance per side); null: the goal itself.
-    # Envs without a rim_height (the toy, a custom env) have no pocket: the goal itself.
-    align_tolerance: Optional[float] = bounded(None, gt=0.0)  # noqa: UP045 (OmegaConf)
-    align_margin: float = bounded(0.01, ge=0.0)  # metres: the raised z reference, above the rim
 
     def check(self) -> list[tuple[str, str]]:
         if len(self.response) != 6 or not all(r > 0 for r in self.response):
@@ -295,7 +290,7 @@ class SACDirectionalConfig(SACConfig):
     fixed_alpha: bool = True
     init_scale: float = bounded(0.1, gt=1e-4)
     init_random_frames: int = bounded(0, ge=0)
-    target: TargetConfig = field(default_factory=lambda: TargetConfig(align_tolerance=0.0015))
+    target: TargetConfig = field(default_factory=TargetConfig)
 
 
 #: The learner configurations by ``agent.name``.

@@ -49,7 +49,7 @@ from .checkpoint import tensordict_from_plain, tensordict_to_plain
 from .config import DirectionalConfig, TargetConfig
 from .offset import fit_interest_offset, offset_pose
 
-__all__ = ["pose_error", "aligned_error", "directional_target", "DirectionalTargets", "DirectionalLearner"]
+__all__ = ["pose_error", "directional_target", "DirectionalTargets", "DirectionalLearner"]
 
 #: What an episode's targets are computed from.
 _POSES = ("ee_pose", "interest_pose", "nominal_pose")
@@ -68,35 +68,6 @@ def pose_error(reference: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     """``(r_p - c_p, r_q ⊖ c_q)`` ``[*B, 6]`` of a reference and a pose ``[*B, 7]`` (rotation vector)."""
     rotation = quat_difference(quat_normalize(reference[..., 3:]), quat_normalize(pose[..., 3:]))
     return torch.cat([reference[..., :3] - pose[..., :3], rotation], -1)
-
-
-def aligned_error(error: torch.Tensor, rim_height: float, tolerance: float, margin: float) -> torch.Tensor:
-    r"""The pose error ``[*B, 6]`` (:func:`pose_error`, to the goal) with the z reference raised above the
-    pocket while the object is laterally off: align before descent.
-
-    .. math::
-        e'_z = e_z + m\, w\, (h + \delta), \qquad
-        w = \mathrm{clip}\Big(\frac{\lVert e_{xy} \rVert - c}{c}, 0, 1\Big), \qquad m = [-e_z \ge h - c],
-
-    with :math:`h` the rim's height above the goal, :math:`c` the tolerance (the clearance per side) and
-    :math:`\delta` the margin. Above the rim (:math:`m = 1`) an object off by more than :math:`2c` gets the
-    reference :math:`\delta` above the rim, so its target slows the descent (up to the residual's range)
-    while the lateral error is removed; within :math:`c` the reference is the goal. Inside the pocket
-    (:math:`m = 0`) the error is unchanged. The low-gain descent otherwise reaches the rim before a far
-    start's lateral lag is corrected, and friction holds the block there (``docs/learners.md``).
-
-    Examples:
-        >>> e = torch.tensor([[0.001, 0, -0.1, 0, 0, 0],    # 1 mm off, 100 mm above: descend
-        ...                   [0.004, 0, -0.1, 0, 0, 0],    # 4 mm off: the reference 10 mm above the rim
-        ...                   [0.004, 0, -0.03, 0, 0, 0]])  # 4 mm off inside the pocket: unchanged
-        >>> [round(v, 4) for v in aligned_error(e, 0.07, 0.0015, 0.01)[:, 2].tolist()]
-        [-0.1, -0.02, -0.03]
-    """
-    lateral = error[..., :2].norm(dim=-1, keepdim=True)  # [*B, 1]
-    w = ((lateral - tolerance) / tolerance).clamp(0.0, 1.0)  # [*B, 1]
-    above = (-error[..., 2:3] >= rim_height - tolerance).to(error.dtype)  # [*B, 1]
-    z = error[..., 2:3] + above * w * (rim_height + margin)  # [*B, 1]
-    return torch.cat([error[..., :2], z, error[..., 3:]], -1)
 
 
 def directional_target(
@@ -169,16 +140,13 @@ class DirectionalTargets:
         ee_goal: the end-effector's goal pose ``[7]`` (``reference="ee_goal"``).
         reward_model: the env's reward of true interest poses ``[N, 7] -> [N]`` (its ``interest_reward``),
             needed by ``interest_offset="from_reward"``.
-        rim_height: the pocket's rim above the goal (the env's ``rim_height``), for ``cfg.align_tolerance``
-            (:func:`aligned_error`); ``None``: no pocket, the goal itself.
     """
 
     def __init__(
         self, cfg: TargetConfig, max_delta: torch.Tensor, goal: torch.Tensor, ee_goal: torch.Tensor,
-        reward_model=None, rim_height: float | None = None,
+        reward_model=None,
     ):  # fmt: skip
         self.cfg, self.max_delta, self.goal, self.ee_goal = cfg, max_delta, goal, ee_goal
-        self.rim_height = rim_height
         self.gain = cfg.gain / torch.tensor(cfg.response)  # [6], G = L J_d^-1
         self.estimate_offset = cfg.interest_offset == "from_reward"
         if self.estimate_offset and reward_model is None:
@@ -206,8 +174,6 @@ class DirectionalTargets:
                 offset = offset_pose(self.offset).to(interest.dtype)
                 interest = pose_compose(interest, offset.expand_as(interest))
             error = pose_error(self.goal.expand_as(interest), interest)
-            if self.cfg.align_tolerance is not None and self.rim_height is not None:
-                error = aligned_error(error, self.rim_height, self.cfg.align_tolerance, self.cfg.align_margin)
         elif self.cfg.reference == "ee_goal":
             ee = poses("ee_pose")
             error = pose_error(self.ee_goal.expand_as(ee), ee)
@@ -343,15 +309,14 @@ class DirectionalLearner:
         goal, ee_goal: the interest object's and the end-effector's goal poses ``[7]``.
         device: where the policy and its regression live (the targets are kept on the CPU and each sampled
             batch is moved here).
-        reward_model, rim_height: the env's reward of true interest poses and its pocket's rim height
-            (:class:`DirectionalTargets`).
+        reward_model: the env's reward of true interest poses (:class:`DirectionalTargets`).
     """
 
     init_random_frames = 0
 
     def __init__(
         self, cfg: DirectionalConfig, obs_dim: int, action_spec: TensorSpec, max_delta, goal, ee_goal,
-        device: torch.device | str = "cpu", reward_model=None, rim_height: float | None = None,
+        device: torch.device | str = "cpu", reward_model=None,
     ):  # fmt: skip
         self.cfg, self.device = cfg, torch.device(device)
         act_dim = action_spec.shape[-1]
@@ -368,7 +333,7 @@ class DirectionalLearner:
         self.policy = TensorDictSequential(self.eval_policy, noise)  # the average explores, pi is refit
         # foreach: the multi-tensor Adam, the same update with less per-step overhead on the CPU
         self.optimizer = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr, foreach=True)
-        self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal, reward_model, rim_height)
+        self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal, reward_model)
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
         """Store the targets of the episodes ``data [T]`` finishes, then regress once per finished episode."""

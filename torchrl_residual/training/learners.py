@@ -50,13 +50,12 @@ def make_learner(cfg: TrainConfig, env: EnvBase) -> Learner:
     base = innermost_env(env)
     goal, ee_goal, _ = goal_frames(base, res.obs_position_scale, res.obs_orientation_scale)
     reward_model = getattr(base, "interest_reward", None)  # the reward of a true interest pose
-    rim_height = getattr(base, "rim_height", None)  # the pocket's rim above the goal
     if cfg.agent.name == "directional":
         return DirectionalLearner(
-            cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device, reward_model, rim_height
+            cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device, reward_model
         )
     if cfg.agent.name == "sac_directional":
         return SACDirectionalLearner(
-            cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device, reward_model, rim_height
+            cfg.agent, obs_dim, action_spec, max_delta, goal, ee_goal, device, reward_model
         )
     raise ValueError(f"agent.name: no learner {cfg.agent.name!r}")

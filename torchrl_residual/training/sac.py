@@ -215,16 +215,14 @@ class SACDirectionalLearner(SACLearner):
         obs_dim, action_spec, device: as :class:`SACLearner`.
         max_delta: the residual range per axis ``[6]``.
         goal, ee_goal: the interest object's and the end-effector's goal poses ``[7]``.
-        reward_model, rim_height: the env's reward of true interest poses and its pocket's rim height
-            (``DirectionalTargets``).
+        reward_model: the env's reward of true interest poses (``DirectionalTargets``).
     """
 
     def __init__(self, cfg: SACDirectionalConfig, obs_dim: int, action_spec: TensorSpec,
                  max_delta: torch.Tensor, goal: torch.Tensor, ee_goal: torch.Tensor,
-                 device: torch.device | str = "cpu", reward_model=None,
-                 rim_height: float | None = None):  # fmt: skip
+                 device: torch.device | str = "cpu", reward_model=None):  # fmt: skip
         super().__init__(cfg, obs_dim, action_spec, device)
-        self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal, reward_model, rim_height)
+        self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal, reward_model)
 
     def actor_loss_extra(self) -> torch.Tensor | None:
         if len(self.targets) == 0 or self.cfg.weight == 0:
