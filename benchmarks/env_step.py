@@ -1,14 +1,16 @@
 """Cost of one policy step (100 physics ticks with the 1 kHz impedance controller) against bare physics.
 
-Prints one JSON line: for each Jacobian backend and control loop (``native``: the whole step in one C call,
+Prints one JSON line: for each kinematics backend (MuJoCo's site pose and ``mj_jacSite``; the exported
+pytorch-kinematics chain) and control loop (``native``: the whole step in one C call,
 :mod:`torchrl_residual.envs.native`; ``python``: the per-tick NumPy law, as composer's ``before_substep``
 runs it) the median wall time of a policy step (law + MuJoCo step in dm_control's legacy order ``mj_step2`` +
 ``mj_step1``), the median of 100 bare ``mj_step`` calls from the same states with their torques held, their
-ratio (the target: at most 1.5 for the default backend and loop), the per-tick cost of the Python law
+ratio (the targets: at most 1.5 for the default backend and loop, at most 1.15 for the chain's native loop,
+and that within 1.1 of MuJoCo's native loop), the per-tick cost of the Python law
 alone, the task's reward on NumPy and on torch, and, when the TorchRL env builds, the median of one full
 ``env.step`` per loop. Loops and bare steps are timed interleaved, rep by rep, from the same states (the
-machine is shared and noisy). The backends are timed in free space (the arm above the board); the default
-backend also with the red shape pressed into the pocket (contacts make ``mj_step`` dearer). One torch thread.
+machine is shared and noisy). The backends are timed in free space (the arm above the board) and with the
+red shape pressed into the pocket (contacts make ``mj_step`` dearer). One torch thread.
 
     .venv/bin/python benchmarks/env_step.py [--reps 100] [--no-env]
 """
@@ -207,7 +209,12 @@ def main():
         result[backend] = bench_backend(
             backend, args.reps if backend == "mujoco" else max(5, args.reps // 10)
         )
-    result["insertion_contacts"] = {"mujoco": bench_backend("mujoco", args.reps, "insertion")}
+    result["insertion_contacts"] = {
+        backend: bench_backend(
+            backend, args.reps if backend == "mujoco" else max(5, args.reps // 10), "insertion"
+        )
+        for backend in BACKENDS
+    }
     result["reward"] = bench_reward(args.reps)
     if not args.no_env:
         try:

@@ -226,11 +226,12 @@ def test_backends_same_torque_at_random_configurations(physics):
         d.qpos[:7] = rng.uniform(P.JOINT_POSITION_LOWER, P.JOINT_POSITION_UPPER)
         d.qvel[:7] = rng.normal(scale=0.5, size=7)
         mujoco.mj_forward(m, d)
-        np.testing.assert_allclose(c_pk.jacobian(), c_mj.jacobian(), atol=1e-7)
+        np.testing.assert_allclose(c_pk.jacobian(), c_mj.jacobian(), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(c_pk.tcp_pose(), c_mj.tcp_pose(), rtol=0, atol=1e-9)
         pose = offset_pose(c_mj.tcp_pose(), (0.01, -0.02, 0.0), (0.05, 0.0, 0.1))
         for c in (c_mj, c_pk):
             c.reset(P.HOME_QPOS, pose)
-        np.testing.assert_allclose(c_pk.compute(), c_mj.compute(), atol=1e-6)
+        np.testing.assert_allclose(c_pk.compute(), c_mj.compute(), rtol=0, atol=1e-9)
 
 
 def _episode(physics, backend, ticks):
@@ -247,8 +248,8 @@ def test_backends_same_episode(physics, base_physics, seconds):
     other.forward()
     end_mj = _episode(physics, "mujoco", int(seconds * 1000))
     end_pk = _episode(other, "pytorch_kinematics", int(seconds * 1000))
-    assert np.linalg.norm(end_mj[:3] - end_pk[:3]) < 5e-4
-    assert geometry.quat_angle(torch.from_numpy(end_mj[3:]), torch.from_numpy(end_pk[3:])).item() < 1e-3
+    assert np.linalg.norm(end_mj[:3] - end_pk[:3]) < 1e-9
+    assert geometry.quat_angle(torch.from_numpy(end_mj[3:]), torch.from_numpy(end_pk[3:])).item() < 1e-7
 
 
 # -------------------------------------------------------------------------------- tracking

@@ -260,9 +260,58 @@ def test_disabled_by_env_var_runs_the_python_loop(base_physics, monkeypatch):
         env.close()
 
 
-def test_pytorch_kinematics_backend_stays_on_the_python_loop(base_physics):
-    ctrl = _controller(_physics(base_physics), backend="pytorch_kinematics", loop="native")
-    assert ctrl.loop == "python"
+# -------------------------------------------------------------------------------- the exported chain
+@needs_native
+def test_the_exported_chain_gives_mujocos_and_pytorch_kinematics_pose_and_jacobian(base_physics):
+    """On random joint configurations the C loop's chain kinematics equal MuJoCo's site pose and mj_jacSite,
+    and pytorch-kinematics' own jacobian() and forward kinematics (the Python backend), to 1e-9."""
+    ph = _physics(base_physics)
+    ctrl = _controller(ph, backend="pytorch_kinematics")
+    assert ctrl.loop == "native"
+    m, d = ph.model.ptr, ph.data.ptr
+    rng = np.random.default_rng(5)
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    for _ in range(25):
+        d.qpos[:7] = rng.uniform(P.JOINT_POSITION_LOWER, P.JOINT_POSITION_UPPER)
+        mujoco.mj_forward(m, d)
+        xpos, xmat, jac = ctrl._native.chain_kinematics(d.qpos[:7])
+        mujoco.mj_jacSite(m, d, jacp, jacr, ctrl.site_id)
+        np.testing.assert_allclose(xpos, d.site_xpos[ctrl.site_id], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(xmat.reshape(9), d.site_xmat[ctrl.site_id], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(jac, np.concatenate([jacp[:, :7], jacr[:, :7]]), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(ctrl.jacobian(), jac, rtol=0, atol=1e-9)  # pytorch-kinematics' jacobian()
+        np.testing.assert_allclose(ctrl.tcp_pose()[:3], xpos, rtol=0, atol=1e-9)
+    assert np.abs(jac).max() > 0.1  # a Jacobian, not zeros
+
+
+@needs_native
+@pytest.mark.parametrize("scenario", ["free", "contact"])
+def test_both_backends_give_the_same_torques_tick_by_tick(base_physics, scenario):
+    """A second of ticks from the same state under the chain (native and Python loops) and under MuJoCo's
+    kinematics: the same torque at every tick, to 1e-9 N m."""
+    torques = {}
+    for backend, loop in (
+        ("mujoco", "native"),
+        ("pytorch_kinematics", "native"),
+        ("pytorch_kinematics", "python"),
+    ):
+        ph = _physics(base_physics)
+        ctrl = _controller(ph, ImpedanceGains.high(), backend=backend, loop=loop)
+        assert ctrl.loop == loop
+        target = ctrl.tcp_pose()
+        target[:3] += [0.02, -0.01, -0.6 if scenario == "contact" else -0.03]  # contact: down into the board
+        ctrl.set_target(target)
+        ticks = []
+        for _ in range(1000 if loop == "native" else 200):
+            assert ctrl.run(1) == (1, False, 0)
+            ticks.append(ctrl._tau_prev.copy())
+        torques[backend, loop] = np.stack(ticks)
+        if backend == "mujoco":
+            in_contact = ph.data.ncon > 0
+    reference = torques["mujoco", "native"]
+    np.testing.assert_allclose(torques["pytorch_kinematics", "native"], reference, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(torques["pytorch_kinematics", "python"], reference[:200], rtol=0, atol=1e-9)
+    assert np.abs(reference).max() > 1.0 and in_contact == (scenario == "contact")
 
 
 def test_bad_inputs_raise_value_errors(base_physics, env_pair):

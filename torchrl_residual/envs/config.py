@@ -154,10 +154,12 @@ class UbongoEnvConfig:
         success_position_tol: metres; success when the red shape is this close to its inserted pose...
         success_angle_tol_deg: ...and within this many degrees (the paper: 5 mm and 5 degrees).
         unstable_qvel: rad/s; a joint speed above this (or NaN, or a MuJoCo warning) flags a blow-up.
-        jacobian_backend: ``"mujoco"`` (``mj_jacSite``) or ``"pytorch_kinematics"``.
+        jacobian_backend: where the controller's TCP pose and Jacobian come from: ``"pytorch_kinematics"``
+            (the default: a chain built from the MJCF by pytorch-kinematics, evaluated natively from its
+            exported fixed transforms and joint axes) or ``"mujoco"`` (the site pose and ``mj_jacSite``, the
+            reference).
         control_loop: ``"native"`` (the 100 ticks of a policy step in one C call, built at first use; the
-            Python loop if it cannot be built) or ``"python"`` (one ``before_substep`` call per tick); the
-            pytorch-kinematics backend always runs the Python loop.
+            Python loop if it cannot be built) or ``"python"`` (one ``before_substep`` call per tick).
         ik_attempts: start poses tried at reset before giving up when inverse kinematics does not converge.
 
     Raises:
@@ -187,7 +189,7 @@ class UbongoEnvConfig:
     success_position_tol: float = 0.005
     success_angle_tol_deg: float = 5.0
     unstable_qvel: float = 100.0
-    jacobian_backend: str = "mujoco"
+    jacobian_backend: str = "pytorch_kinematics"
     control_loop: str = "native"
     ik_attempts: int = 10
 

@@ -6,8 +6,12 @@ filters the 10 Hz set-point every tick as franka_ros does: ``p_d <- a p_target +
 ``q_d <- slerp(q_d, q_target, a)`` with ``a = filter_alpha``. The torque is rate-limited
 (``max_torque_rate``, 1 N·m per tick for the Panda) and clipped to the actuator limits.
 
-Jacobian backends (:data:`BACKENDS`): MuJoCo's ``mj_jacSite`` (``"mujoco"``, the default) and a
-pytorch-kinematics chain built from the MJCF (``"pytorch_kinematics"``); both give the same torques.
+Kinematics backends (:data:`BACKENDS`), where the TCP pose and the geometric Jacobian come from: a
+pytorch-kinematics chain built from the MJCF (``"pytorch_kinematics"``, the default), or MuJoCo's site pose
+and ``mj_jacSite`` (``"mujoco"``, the reference). The Python loop evaluates the chain with
+pytorch-kinematics' own tensor code (the readable specification), the native loop from its fixed transforms
+and joint axes, exported once (:func:`~torchrl_residual.envs.kinematics.export_chain`). Both backends give
+the same torques (1e-9).
 Control loops (:data:`LOOPS`): ``"native"`` runs the whole control step (filter, law, ``ctrl``, physics step)
 in one C call (:mod:`torchrl_residual.envs.native`, built at first use; the Python loop if it cannot be
 built), ``"python"`` the per-tick NumPy law. ``benchmarks/env_step.py`` times them;
@@ -42,11 +46,11 @@ __all__ = [
     "impedance_torque",
 ]
 
-#: Jacobian backends: ``"mujoco"`` (``mj_jacSite``) and ``"pytorch_kinematics"`` (a chain of the MJCF).
+#: Kinematics backends: ``"mujoco"`` (site pose, ``mj_jacSite``) and ``"pytorch_kinematics"`` (a chain of the
+#: MJCF).
 BACKENDS = ("mujoco", "pytorch_kinematics")
-DEFAULT_BACKEND = "mujoco"
-#: ``"native"``: the whole control step in one C call; ``"python"``: the per-tick NumPy law. The
-#: pytorch-kinematics backend always runs the Python loop.
+DEFAULT_BACKEND = "pytorch_kinematics"
+#: ``"native"``: the whole control step in one C call; ``"python"``: the per-tick NumPy law.
 LOOPS = ("native", "python")
 DEFAULT_LOOP = "native"
 
@@ -67,7 +71,8 @@ class CartesianImpedanceController:
         gains: :class:`ImpedanceGains` (default: low, franka_ros).
         effects: :class:`UnmodelledEffects` (default: all on); the controller uses ``unknown_block_mass``
             (joint friction and the grasp error belong to the model and the task).
-        backend: ``"mujoco"`` (``mj_jacSite``) or ``"pytorch_kinematics"`` (chain from our MJCF).
+        backend: ``"mujoco"`` (site pose and ``mj_jacSite``) or ``"pytorch_kinematics"`` (the pose and the
+            Jacobian of a chain from our MJCF).
         site: the TCP site (names are looked up exactly, then by unique ``/name`` suffix).
         joints: the 7 arm hinge joints, in order, consecutive in the model.
         actuators: the 7 torque motors (gear 1) on those joints, in the same order; default: the actuator
@@ -79,8 +84,7 @@ class CartesianImpedanceController:
         chain: a ``pytorch_kinematics.SerialChain`` (float64, root = robot base, end = ``site``) for the
             pytorch-kinematics backend; default ``torchrl_residual.envs.kinematics.build_chain(model, site)``.
         loop: ``"native"`` (default) or ``"python"``, the implementation :meth:`run` uses; ``loop`` (the
-            attribute) is the one in use: ``"python"`` for the pytorch-kinematics backend or when the native
-            loop cannot be built (one warning).
+            attribute) is the one in use: ``"python"`` when the native loop cannot be built (one warning).
 
     Raises:
         ValueError: unknown backend or names, joints that are not consecutive hinges, actuators that are not
@@ -186,14 +190,14 @@ class CartesianImpedanceController:
         self._p_des, self._q_des = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])  # filtered set-point
         self._p_tgt, self._q_tgt = np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0])  # 10 Hz target
         self._a_p_tgt = np.zeros(3)
-        self._chain = None
+        self._chain = self.chain_arrays = None
         if backend == "pytorch_kinematics":
             self._setup_chain(chain, mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, self.site_id))
         self._jacobian = self._jacobian_mujoco if backend == "mujoco" else self._jacobian_pk
         self._warnings = d.warning.number  # [mjNWARNING] view: the counts dm_control checks per step
         self._rk4 = model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
         self._native = None
-        if loop == "native" and backend == "mujoco":
+        if loop == "native":
             from torchrl_residual.envs import native
 
             lib = native.load_library()
@@ -211,17 +215,22 @@ class CartesianImpedanceController:
 
     # ---------------------------------------------------------------- Jacobians
     def _setup_chain(self, chain, site: str):
-        if chain is None:
-            from torchrl_residual.envs.kinematics import build_chain
+        from torchrl_residual.envs.kinematics import build_chain, export_chain
 
+        if chain is None:
             chain = build_chain(self.model, end_site=site)
         self._chain = chain.to(dtype=torch.float64)
         if len(self._chain.get_joint_parameter_names()) != self.n:
             raise ValueError(
                 f"chain: expected {self.n} joints, got {self._chain.get_joint_parameter_names()}"
             )
+        self.chain_arrays = export_chain(self._chain)  # what the native loop evaluates
+        root = self._chain.get_frame_names(exclude_fixed=False)[0]
+        self._root_body = arm.resolve_id(self.model, mujoco.mjtObj.mjOBJ_BODY, root, "chain root body")
         self._q_torch = torch.from_numpy(self._qpos)  # shares memory with mjData's qpos: [n]
-        self._R_wb = np.eye(3)  # chain root orientation in the world, set by reset()
+        self._T_wb = np.eye(4)  # the chain's root in the world, set by reset() (the native loop reads it)
+        # the TCP pose comes from the chain: the law and tcp_pose() read these instead of mjData's site
+        self._xpos, self._xmat = np.zeros(3), np.zeros(9)
 
     def _jacobian_mujoco(self):
         mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site_id)
@@ -229,10 +238,15 @@ class CartesianImpedanceController:
             self._J[:] = self._Jfull[:, self._dslice]
 
     def _jacobian_pk(self):
+        """Pose and Jacobian from pytorch-kinematics' chain, moved from its root frame to the world."""
         with torch.no_grad():
-            Jb = self._chain.jacobian(self._q_torch[None]).numpy()[0]  # [6, n] in the chain's root frame
-        np.dot(self._R_wb, Jb[:3], out=self._J[:3])
-        np.dot(self._R_wb, Jb[3:], out=self._J[3:])
+            Jb, tf = self._chain.jacobian(self._q_torch[None], ret_eef_pose=True)  # [1, 6, n], [1, 4, 4]
+        Jb, tf = Jb.numpy()[0], tf.numpy()[0]
+        R_wb, p_wb = self._T_wb[:3, :3], self._T_wb[:3, 3]
+        np.dot(R_wb, Jb[:3], out=self._J[:3])
+        np.dot(R_wb, Jb[3:], out=self._J[3:])
+        self._xpos[:] = R_wb @ tf[:3, 3] + p_wb
+        self._xmat[:] = (R_wb @ tf[:3, :3]).reshape(9)
 
     def jacobian(self) -> np.ndarray:
         """The TCP's world-frame geometric Jacobian ``[6, n]`` from the selected backend (a copy)."""
@@ -241,7 +255,9 @@ class CartesianImpedanceController:
 
     # ---------------------------------------------------------------- set-points
     def tcp_pose(self) -> np.ndarray:
-        """Current TCP pose in the world ``[7]``."""
+        """Current TCP pose in the world ``[7]`` (the backend's: MuJoCo's site or the chain's end)."""
+        if self._chain is not None:
+            self._jacobian_pk()
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, self._xmat)
         return np.concatenate([self._xpos, quat])
@@ -253,6 +269,9 @@ class CartesianImpedanceController:
         null-space posture to ``q_nullspace`` (default: the current joints), and the torque-rate limiter to
         the law's output for the current state. Kinematics in ``data`` must be current (``mj_forward``).
         """
+        if self._chain is not None:  # the chain's root (the robot base body) in the world
+            self._T_wb[:3, :3] = self.data.xmat[self._root_body].reshape(3, 3)
+            self._T_wb[:3, 3] = self.data.xpos[self._root_body]
         if q_nullspace is None:
             self._q_ns[:] = self._qpos
         else:
@@ -264,11 +283,6 @@ class CartesianImpedanceController:
         self._p_des[:], self._q_des[:] = pose[:3], pose[3:]
         self._p_tgt[:], self._q_tgt[:] = pose[:3], pose[3:]
         np.multiply(self._p_tgt, self._alpha, out=self._a_p_tgt)
-        if self._chain is not None:
-            with torch.no_grad():
-                _, tf = self._chain.jacobian(self._q_torch[None], ret_eef_pose=True)
-            R_be = tf[0, :3, :3].numpy()
-            self._R_wb = self._xmat.reshape(3, 3) @ R_be.T
         self._law(rate_limit=False)  # tau_prev <- the law's output at the start, clipped to the limits
 
     def set_target(self, pose_world: Sequence[float]):
@@ -400,5 +414,6 @@ class CartesianImpedanceController:
 
     def state_errors(self) -> tuple[np.ndarray, np.ndarray]:
         """``(p_des - p [3], q_des ⊖ q [3])`` against the filtered set-point, world frame (copies)."""
+        self._jacobian()  # the chain backend's pose
         self._errors()
         return self._perr.copy(), self._rerr.copy()

@@ -3,8 +3,11 @@
 * :func:`dh_forward_kinematics` -- batched torch FK from Franka's modified-DH table (the ground truth the
   MJCF is tested against).
 * :func:`build_chain` -- a float64 :class:`pytorch_kinematics.SerialChain` from the *compiled* MuJoCo model,
-  rooted at the robot base body (so free bodies elsewhere in the scene are ignored), with the mujoco-4 /
+  rooted at the robot base body (so free bodies elsewhere in the scene are ignored), built in float64 (its
+  offsets equal MuJoCo's; pytorch-kinematics' own MJCF builder rounds them to float32), with the mujoco-4 /
   numpy-2 ``JOINT_TYPE_MAP`` workaround. Poses and Jacobians are in the base frame.
+* :func:`export_chain` -- the chain's fixed parts as arrays (:class:`ChainArrays`), for the native control
+  loop, which evaluates the pose and the Jacobian from them at every tick.
 * :func:`solve_ik` -- damped least squares on ``mj_jacSite`` with joint-limit clamping and a weak pull
   towards the initial configuration in the null space; used by the env's reset to place the red shape in the
   start region.
@@ -27,6 +30,8 @@ from torchrl_residual.envs import panda as _panda
 __all__ = [
     "dh_forward_kinematics",
     "build_chain",
+    "ChainArrays",
+    "export_chain",
     "solve_ik",
     "IKResult",
     "IKConvergenceError",
@@ -120,12 +125,92 @@ def build_chain(
     model = _raw_model(physics_or_model)
     root = model.body(resolve_name(model, mujoco.mjtObj.mjOBJ_BODY, base_body))
     end_name = model.site(resolve_name(model, mujoco.mjtObj.mjOBJ_SITE, end_site)).name
+    f64 = torch.float64
     root_frame = pk_frame.Frame(
-        root.name, link=pk_frame.Link(root.name, offset=pkt.Transform3d()), joint=pk_frame.Joint()
+        root.name,
+        link=pk_frame.Link(root.name, offset=pkt.Transform3d(dtype=f64)),
+        joint=pk_frame.Joint(dtype=f64),
     )
-    pk_mjcf._build_chain_recurse(model, root_frame, root)  # private helper of pytorch-kinematics 0.10
-    chain = pk.SerialChain(pk.Chain(root_frame), end_name)
-    return chain.to(dtype=torch.float64)
+    _add_children(model, root_frame, root)
+    return pk.SerialChain(pk.Chain(root_frame, dtype=f64), end_name, dtype=f64)
+
+
+def _add_children(model: mujoco.MjModel, parent_frame, parent_body) -> None:
+    """pytorch-kinematics' MJCF recursion (``mjcf._build_chain_recurse``) in float64: the child bodies (one
+    hinge or none each) and the sites of ``parent_body`` as frames below ``parent_frame``. pytorch-kinematics'
+    own builds its offsets in float32, which moves the TCP by about 2e-8 m; the chain must agree with MuJoCo
+    to 1e-9."""
+    f64 = torch.float64
+    for body_id in range(model.nbody):
+        body = model.body(body_id)
+        if body.parentid != parent_body.id or body_id == parent_body.id:
+            continue
+        if body.jntnum > 1:
+            raise ValueError(
+                f"chain: body {body.name!r} has {int(body.jntnum)} joints; one or none supported"
+            )
+        if body.jntnum == 1:
+            jnt = model.joint(body.jntadr[0])
+            joint = pk_frame.Joint(
+                jnt.name, offset=pkt.Transform3d(pos=jnt.pos, dtype=f64), axis=jnt.axis,
+                joint_type=pk_mjcf.JOINT_TYPE_MAP[int(jnt.type[0])], limits=(jnt.range[0], jnt.range[1]),
+                dtype=f64,
+            )  # fmt: skip
+        else:
+            joint = pk_frame.Joint(body.name + "_fixed_joint", dtype=f64)
+        link = pk_frame.Link(body.name, offset=pkt.Transform3d(rot=body.quat, pos=body.pos, dtype=f64))
+        child = pk_frame.Frame(name=body.name, link=link, joint=joint)
+        parent_frame.children = [*parent_frame.children, child]
+        _add_children(model, child, body)
+    for site_id in range(model.nsite):
+        site = model.site(site_id)
+        if site.bodyid == parent_body.id:
+            link = pk_frame.Link(site.name, offset=pkt.Transform3d(rot=site.quat, pos=site.pos, dtype=f64))
+            child = pk_frame.Frame(name=site.name, link=link, joint=pk_frame.Joint(dtype=f64))
+            parent_frame.children = [*parent_frame.children, child]
+
+
+@dataclasses.dataclass(frozen=True)
+class ChainArrays:
+    r"""A serial chain's fixed parts, root to end frame, as the native loop reads them.
+
+    Forward kinematics from the chain's root: :math:`T(q) = \prod_f S_f\, \mathrm{Rot}(a_f, q_{j(f)})`,
+    the rotation only for revolute frames (pytorch-kinematics' own composition: a frame's local transform
+    is its link offset times its joint offset times the joint's motion).
+
+    Attributes:
+        static: ``[F, 4, 4]`` each frame's fixed transform from its parent, before its joint: ``S_f``.
+        axis: ``[F, 3]`` the frame's joint axis in the frame (unit).
+        revolute: ``[F]`` int32, 1 where the frame's joint is revolute, 0 where it is fixed.
+    """
+
+    static: np.ndarray
+    axis: np.ndarray
+    revolute: np.ndarray
+
+
+def export_chain(chain: pk.SerialChain) -> ChainArrays:
+    """The fixed transforms and joint axes of a pytorch-kinematics ``SerialChain`` (float64), root to end.
+
+    Raises:
+        ValueError: a joint that is neither revolute nor fixed (the controller's chain has hinges only).
+    """
+    eye = torch.eye(4, dtype=torch.float64)
+    static, axis, revolute = [], [], []
+    for name in chain.get_frame_names(exclude_fixed=False):
+        frame = chain.find_frame(name)
+        kind = frame.joint.joint_type
+        if kind not in ("fixed", "revolute"):
+            raise ValueError(
+                f"chain: frame {name!r} has a {kind} joint; only revolute and fixed are supported"
+            )
+        link = eye if frame.link.offset is None else frame.link.offset.get_matrix()[0].to(torch.float64)
+        joint = eye if frame.joint.offset is None else frame.joint.offset.get_matrix()[0].to(torch.float64)
+        static.append((link @ joint).numpy())
+        a = frame.joint.axis.to(torch.float64)
+        axis.append((a / a.norm()).numpy())
+        revolute.append(1 if kind == "revolute" else 0)
+    return ChainArrays(np.stack(static), np.stack(axis), np.asarray(revolute, dtype=np.int32))
 
 
 # ----------------------------------------------------------------------------------------------------

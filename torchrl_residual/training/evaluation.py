@@ -72,8 +72,9 @@ def episode_metrics(rollout: TensorDictBase, limit: int) -> dict[str, float]:
 
 def new_starts(env: EnvBase, policy: Callable, episodes: int, seed: int) -> dict:
     """The final policy on ``episodes`` new starts of ``seed``: success rate with its binomial standard
-    error ``sqrt(p (1 - p) / n)``, the episodes' count, their mean steps to success, and how the failures ended (``rim`` / ``stall``,
-    :func:`~torchrl_residual.diagnostics.modes.failure_modes`, for envs that report the interest pose)."""
+    error ``sqrt(p (1 - p) / n)``, the episodes' count, their mean steps to success, and how the failures
+    ended (``rim`` / ``stall``, :func:`~torchrl_residual.diagnostics.modes.failure_modes`, for envs that
+    report the interest pose)."""
     from torchrl_residual.diagnostics.modes import failure_modes
 
     metrics = evaluate(env, policy, episodes, seed)

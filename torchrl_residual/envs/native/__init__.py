@@ -109,8 +109,9 @@ def _bind(path: Path) -> ctypes.CDLL:
     vp, ip = ctypes.c_void_p, ctypes.c_int
     lib.tr_header_version.restype = ip
     lib.tr_max_joints.restype = ip
-    for name in ("tr_law", "tr_compute", "tr_control_loop"):
+    for name in ("tr_law", "tr_compute", "tr_control_loop", "tr_chain_kinematics"):
         getattr(lib, name).restype = ip
+    lib.tr_chain_kinematics.argtypes = [vp, vp, vp, vp, vp]
     lib.tr_law.argtypes = [vp, vp, vp, ip]
     lib.tr_compute.argtypes = [vp, vp, vp]
     lib.tr_control_loop.argtypes = [vp, vp, vp, ip, ip, vp]
@@ -174,6 +175,12 @@ class _Controller(ctypes.Structure):
         ("reg", ctypes.c_double),
         ("rate_step", ctypes.c_double),
         *[(name, ctypes.c_void_p) for name in _POINTERS],
+        ("chain", ctypes.c_int),
+        ("n_frames", ctypes.c_int),
+        ("chain_static", ctypes.c_void_p),
+        ("chain_axis", ctypes.c_void_p),
+        ("chain_revolute", ctypes.c_void_p),
+        ("chain_base", ctypes.c_void_p),
     ]
 
 
@@ -182,7 +189,10 @@ class NativeLoop:
 
     Built by :class:`~torchrl_residual.envs.controller.CartesianImpedanceController` (``loop="native"``);
     the controller's set-point, filter state, null-space posture and torque-rate state are the very arrays
-    the C code reads and writes, so the Python and native ticks can be mixed freely.
+    the C code reads and writes, so the Python and native ticks can be mixed freely. With the
+    pytorch-kinematics backend the controller's exported chain (``controller.chain_arrays``,
+    :func:`~torchrl_residual.envs.kinematics.export_chain`) and its root pose in the world (set at each
+    ``reset``) give the C code the TCP pose and Jacobian instead of MuJoCo.
     """
 
     def __init__(self, lib: ctypes.CDLL, controller):
@@ -209,6 +219,17 @@ class NativeLoop:
         for name, a in shared.items():  # the C code must see the controller's own memory
             if a.dtype != np.float64 or not a.flags.c_contiguous:
                 raise RuntimeError(f"controller buffer {name} is not a contiguous float64 array")
+        chain = getattr(c, "chain_arrays", None)
+        if chain is not None:
+            keep["chain_static"] = np.ascontiguousarray(chain.static.reshape(-1), dtype=np.float64)
+            keep["chain_axis"] = np.ascontiguousarray(chain.axis.reshape(-1), dtype=np.float64)
+            keep["chain_revolute"] = np.ascontiguousarray(chain.revolute, dtype=np.int32)
+            base = c._T_wb  # [4, 4], the controller's own buffer (reset writes it)
+            if base.dtype != np.float64 or not base.flags.c_contiguous:
+                raise RuntimeError("controller buffer T_wb is not a contiguous float64 array")
+            shared_chain = {"chain_base": base}
+        else:
+            shared_chain = {}
         self._keep = keep  # alive as long as the struct points at them
         self._struct = _Controller(
             n=c.n,
@@ -220,11 +241,26 @@ class NativeLoop:
             alpha=c._alpha,
             reg=c._reg,
             rate_step=c._rate_step,
-            **{k: _ptr(v) for k, v in {**keep, **shared}.items()},
+            chain=1 if chain is not None else 0,
+            n_frames=0 if chain is None else len(chain.revolute),
+            **{k: _ptr(v) for k, v in {**keep, **shared, **shared_chain}.items()},
         )
         self._sp = ctypes.addressof(self._struct)
         self._out = np.zeros(3, dtype=np.int32)
         self._outp = _ptr(self._out)
+
+    def chain_kinematics(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The exported chain's TCP position ``[3]``, orientation matrix ``[3, 3]`` and Jacobian ``[6, n]`` in
+        the world at joint positions ``q [n]``, as the C loop computes them (for tests and tools)."""
+        if getattr(self._controller, "chain_arrays", None) is None:
+            raise RuntimeError("chain_kinematics: the controller has no exported chain (backend 'mujoco')")
+        q = np.ascontiguousarray(q, dtype=np.float64)
+        if q.shape != (self._controller.n,):
+            raise ValueError(f"q: expected {self._controller.n} joint positions, got shape {q.shape}")
+        xpos, xmat, jac = np.zeros(3), np.zeros(9), np.zeros(6 * self._controller.n)
+        if self._lib.tr_chain_kinematics(self._sp, _ptr(q), _ptr(xpos), _ptr(xmat), _ptr(jac)) != 0:
+            raise RuntimeError("tr_chain_kinematics: the chain's revolute joints are not the controller's")
+        return xpos, xmat.reshape(3, 3), jac.reshape(6, -1)
 
     def compute(self) -> np.ndarray:
         """One tick without stepping (filter, then the law), as ``controller.compute()``; ``tau [n]`` copy."""
