@@ -63,3 +63,16 @@ def test_promp_csv_example_refuses_a_missing_folder(tmp_path):
     example = _load("promp_from_csv")
     with pytest.raises(SystemExit):
         example.main(["--csv-dir", str(tmp_path / "absent")])
+
+
+def test_a_urdf_chain_is_checked_against_the_controllers_chain(capsys, tmp_path):
+    example = _load("chain_from_urdf")
+    result = example.main(["--samples", "50"])  # the URDF written from Franka's DH table
+    assert "50 random configurations" in capsys.readouterr().out
+    assert result["max_position_m"] < 1e-6 and result["max_rotation_rad"] < 1e-6  # float32 URDF chain
+    shifted = example.dh_urdf().replace('xyz="0.0 0.0 0.1034"', 'xyz="0.0 0.0 0.1044"')  # TCP 1 mm further
+    path = tmp_path / "panda.urdf"
+    path.write_text(shifted)
+    assert example.main([str(path), "--samples", "20"])["max_position_m"] > 9e-4
+    with pytest.raises(SystemExit):
+        example.main([str(tmp_path / "missing.urdf")])
