@@ -120,6 +120,24 @@ def test_one_update_changes_parameters_and_losses_are_finite():
     assert torch.allclose(after[k_tgt], expected, atol=1e-7)
 
 
+def test_the_multi_tensor_adam_updates_as_the_plain_one_bit_for_bit():
+    """SACLearner's Adam runs foreach (one kernel per step over all parameters): 20 updates equal the
+    single-tensor Adam's exactly."""
+    states = []
+    for foreach in (True, False):
+        torch.manual_seed(0)
+        learner = _learner()
+        assert learner.optimizer.defaults["foreach"] is True
+        if not foreach:
+            learner.optimizer = torch.optim.Adam(learner.loss.parameters(), lr=learner.cfg.lr, foreach=False)
+        torch.manual_seed(1)
+        for _ in range(20):
+            learner.update(_batch())
+        states.append(learner.loss.state_dict())
+    for key, value in states[0].items():
+        assert torch.equal(value, states[1][key]), key
+
+
 def test_learn_waits_for_the_random_frames_then_updates_once_per_new_frame():
     learner = _learner(init_random_frames=100, batch_size=20)
     assert learner.learn(_batch(60), frames=60) == {} and learner.updates == 0  # still random frames

@@ -148,7 +148,8 @@ class SACLearner:
         self.init_random_frames = cfg.init_random_frames
         self.loss, self.target_updater = make_loss(cfg, self.actor, self.qvalue)
         self.loss.to(self.device)  # log alpha and the target entropy; the networks are there already
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr)
+        # foreach: the multi-tensor Adam, the same update (bit for bit) with less per-step overhead on the CPU
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr, foreach=True)
         self.replay = make_replay_buffer(cfg.batch_size, cfg.buffer_size, device=self.device)
         self.updates = 0
 
