@@ -287,31 +287,67 @@ def test_the_exported_chain_gives_mujocos_and_pytorch_kinematics_pose_and_jacobi
 @needs_native
 @pytest.mark.parametrize("scenario", ["free", "contact"])
 def test_both_backends_give_the_same_torques_tick_by_tick(base_physics, scenario):
-    """A second of ticks from the same state under the chain (native and Python loops) and under MuJoCo's
-    kinematics: the same torque at every tick, to 1e-9 N m."""
+    """An episode's worth of ticks (10 s in free space, a new set-point every 100; 3 s pressed into the
+    board) from the same state under the chain (native loop) and under MuJoCo's kinematics, and the first 200
+    ticks under the chain's Python loop: the same torque at every tick, to 1e-9 N m. (Pressed on at high
+    gains, the two runs' 1e-15 rounding differences grow past 1e-9 after about 4 s of sliding contact, as
+    any rounding difference does there; the low-gain env episode below stays within 1e-9.)"""
     torques = {}
-    for backend, loop in (
-        ("mujoco", "native"),
-        ("pytorch_kinematics", "native"),
-        ("pytorch_kinematics", "python"),
-    ):
+    n = 10_000 if scenario == "free" else 3_000
+    for backend, loop, ticks in (("mujoco", "native", n), ("pytorch_kinematics", "native", n),
+                                 ("pytorch_kinematics", "python", 200)):  # fmt: skip
         ph = _physics(base_physics)
         ctrl = _controller(ph, ImpedanceGains.high(), backend=backend, loop=loop)
         assert ctrl.loop == loop
-        target = ctrl.tcp_pose()
-        target[:3] += [0.02, -0.01, -0.6 if scenario == "contact" else -0.03]  # contact: down into the board
-        ctrl.set_target(target)
-        ticks = []
-        for _ in range(1000 if loop == "native" else 200):
+        start = ctrl.tcp_pose()
+        out = []
+        for k in range(ticks):
+            if k % 100 == 0:  # a 10 Hz set-point: circling, and descending into the board for "contact"
+                target = start.copy()
+                w = k / n
+                target[:3] += [
+                    0.02 * np.cos(6 * w),
+                    0.02 * np.sin(6 * w),
+                    -(0.6 if scenario == "contact" else 0.03) * w,
+                ]
+                ctrl.set_target(target)
             assert ctrl.run(1) == (1, False, 0)
-            ticks.append(ctrl._tau_prev.copy())
-        torques[backend, loop] = np.stack(ticks)
+            out.append(ctrl._tau_prev.copy())
+        torques[backend, loop] = np.stack(out)
         if backend == "mujoco":
             in_contact = ph.data.ncon > 0
     reference = torques["mujoco", "native"]
     np.testing.assert_allclose(torques["pytorch_kinematics", "native"], reference, rtol=0, atol=1e-9)
     np.testing.assert_allclose(torques["pytorch_kinematics", "python"], reference[:200], rtol=0, atol=1e-9)
     assert np.abs(reference).max() > 1.0 and in_contact == (scenario == "contact")
+
+
+@needs_native
+def test_an_env_episode_is_the_same_under_both_backends():
+    """A whole low-gain episode of the env (100 policy steps, down onto the board) under both backends: the
+    torques after every policy step and the joint positions agree to 1e-9."""
+    from torchrl_residual.envs import UbongoEnv
+
+    runs = []
+    for backend in ("mujoco", "pytorch_kinematics"):
+        env = UbongoEnv(UbongoEnvConfig(jacobian_backend=backend))
+        env.set_seed(3)
+        td = env.reset()
+        start = td["ee_pose"].clone()
+        ctrl, taus, qpos = env.task.controller, [], []
+        for t in range(100):
+            w = min(1.0, t / 60)
+            action = start.clone()
+            action[:3] = (1 - w) * start[:3] + w * torch.tensor([0.0, 0.0, 0.10])  # 10 cm above T's origin
+            td = env.step(td.set("action", action))["next"].clone()
+            taus.append(ctrl._tau_prev.copy())
+            qpos.append(env.physics.data.qpos.copy())
+        runs.append((np.stack(taus), np.stack(qpos), env.physics.data.ncon))
+        env.close()
+    (tau_mj, q_mj, n_mj), (tau_pk, q_pk, n_pk) = runs
+    np.testing.assert_allclose(tau_pk, tau_mj, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(q_pk, q_mj, rtol=0, atol=1e-9)
+    assert n_mj == n_pk and n_mj > 0  # it reached the board
 
 
 def test_bad_inputs_raise_value_errors(base_physics, env_pair):
