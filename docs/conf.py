@@ -26,7 +26,8 @@ extensions = [
 ]
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
 root_doc = "index"
-exclude_patterns = ["_build", "examples/*.py", "results/*.md", "results/*/*.md"]  # the report's own tables: in results.md
+# the report's own tables (results/, results/default/): shown in results.md
+exclude_patterns = ["_build", "examples/*.py", "results/*.md", "results/*/*.md"]
 
 myst_enable_extensions = ["dollarmath", "amsmath", "colon_fence"]
 myst_heading_anchors = 4  # [text](page.md#a-heading) links resolve
