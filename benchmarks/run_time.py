@@ -32,8 +32,9 @@ import sys
 import time
 from pathlib import Path
 
+from torchrl_residual.training.loop import PHASES  # the phases summary.json reports
+
 ROOT = Path(__file__).resolve().parents[1]
-PHASES = ("build", "collect", "learn", "eval", "checkpoint", "figures", "video", "new_starts")
 
 
 def run(agent: str, seed: int, out: Path, overrides: list[str]) -> dict:

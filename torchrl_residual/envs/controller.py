@@ -414,6 +414,7 @@ class CartesianImpedanceController:
 
     def state_errors(self) -> tuple[np.ndarray, np.ndarray]:
         """``(p_des - p [3], q_des ⊖ q [3])`` against the filtered set-point, world frame (copies)."""
-        self._jacobian()  # the chain backend's pose
+        if self._chain is not None:  # the chain backend's pose
+            self._jacobian_pk()
         self._errors()
         return self._perr.copy(), self._rerr.copy()

@@ -207,8 +207,7 @@ def export_chain(chain: pk.SerialChain) -> ChainArrays:
         link = eye if frame.link.offset is None else frame.link.offset.get_matrix()[0].to(torch.float64)
         joint = eye if frame.joint.offset is None else frame.joint.offset.get_matrix()[0].to(torch.float64)
         static.append((link @ joint).numpy())
-        a = frame.joint.axis.to(torch.float64)
-        axis.append((a / a.norm()).numpy())
+        axis.append(frame.joint.axis.to(torch.float64).numpy())  # pytorch-kinematics' Joint normalises it
         revolute.append(1 if kind == "revolute" else 0)
     return ChainArrays(np.stack(static), np.stack(axis), np.asarray(revolute, dtype=np.int32))
 
