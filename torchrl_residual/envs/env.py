@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 from torchrl_residual.demos import GOAL_POSE, StartRegion
 from torchrl_residual.envs.config import UbongoEnvConfig
 from torchrl_residual.envs.environment import UbongoEnvironment
-from torchrl_residual.envs.task import UbongoInsertion, pose_reward
+from torchrl_residual.envs.task import UbongoInsertion, episode_seed, pose_reward
 
 __all__ = ["UbongoEnv", "make_env", "DEFAULT_RENDER_KWARGS"]
 
@@ -93,6 +93,7 @@ class UbongoEnv(EnvBase):
             max_reset_attempts=3,
         )
         self.composer_env.reset()  # compiles the model: the grasp and the target frame become known
+        self.reset_draws = 1  # episode seeds the last reset drew (more than 1: composer retried the start)
         self._last_reward = 0.0
         self._make_specs()
 
@@ -161,7 +162,9 @@ class UbongoEnv(EnvBase):
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        self.task.start_draws = 0
         timestep = self.composer_env.reset()
+        self.reset_draws = self.task.start_draws
         out = self._observation(timestep.observation)
         false = torch.zeros(1, dtype=torch.bool)
         out.update(done=false, terminated=false.clone(), truncated=false.clone())
@@ -188,6 +191,20 @@ class UbongoEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             self.composer_env.random_state.seed(seed)
+
+    def seek_episode(self, seed: int, episode: int) -> None:
+        """Seed the start poses with ``seed`` and skip ``episode`` starts without running them.
+
+        The next reset then starts where the ``episode``-th reset (counted from 0) after ``set_seed(seed)``
+        would, provided no earlier reset needed a second draw (``reset_draws``): one env of a batch can
+        start at any episode of a sequence, as a batched evaluation of fixed starts needs.
+        """
+        if isinstance(episode, bool) or not isinstance(episode, int) or episode < 0:
+            raise ValueError(f"episode: expected a non-negative integer, got {episode!r}")
+        random_state = self.composer_env.random_state
+        random_state.seed(seed)
+        for _ in range(episode):
+            episode_seed(random_state)
 
     def render(self, height: int | None = None, width: int | None = None, camera_id: int | str | None = None):
         """An RGB frame of the current state, ``uint8 [H, W, 3]`` tensor (headless EGL rendering)."""

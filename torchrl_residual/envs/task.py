@@ -36,7 +36,14 @@ from torchrl_residual.envs.panda import HOME_QPOS
 from torchrl_residual.envs.poses import IDENTITY_POSE, pose_inv, pose_mul, site_pose
 from torchrl_residual.envs.scene import build_arena
 
-__all__ = ["UbongoInsertion", "pose_reward"]
+__all__ = ["UbongoInsertion", "pose_reward", "episode_seed"]
+
+
+def episode_seed(random_state: np.random.RandomState) -> int:
+    """The seed of one episode's start, drawn from composer's random state: one draw per reset (a reset that
+    composer retries after a failed initialisation draws again)."""
+    return int(random_state.randint(0, 2**31 - 1))
+
 
 _POSE_DIM = 7
 
@@ -107,6 +114,7 @@ class UbongoInsertion(composer.Task):
         self._high = np.array([*config.workspace.high, 1.0, 1.0, 1.0, 1.0])
         self._goal = GOAL_POSE.numpy().copy()  # [7] float64, the inserted pose of I in T
         self.controller: CartesianImpedanceController | None = None
+        self.start_draws = 0  # episode seeds drawn since the env last counted (UbongoEnv._reset)
         self._x_wt = IDENTITY_POSE.copy()  # world pose of the target frame, set after compile
         self._x_tw = IDENTITY_POSE.copy()
         self._true_grasp = IDENTITY_POSE.copy()
@@ -203,7 +211,8 @@ class UbongoInsertion(composer.Task):
     def initialize_episode(self, physics, random_state):
         """Sample the red shape's start in the start region, place the arm there by IK, reset the control."""
         cfg = self.config
-        generator = torch.Generator().manual_seed(int(random_state.randint(0, 2**31 - 1)))
+        generator = torch.Generator().manual_seed(episode_seed(random_state))
+        self.start_draws += 1
         home = np.asarray(HOME_QPOS, dtype=np.float64)
         q = None
         for _ in range(cfg.ik_attempts):

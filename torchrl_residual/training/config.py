@@ -122,6 +122,8 @@ class EvalConfig:
     new_seed: int = bounded(7000, ge=0)
     seed: int = bounded(1000, ge=0)
     video: bool = True  # MP4 of the final policy on the first eval start
+    # episodes run at once, a SerialEnv under the transforms (env=ubongo; 1: one after the other)
+    batch: int = bounded(10, ge=1)
 
 
 @dataclass

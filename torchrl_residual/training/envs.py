@@ -18,6 +18,7 @@ env: ``env.make`` builds it, ``env.nominal`` builds the nominal module, wrapped 
 
 from __future__ import annotations
 
+import functools
 import os
 from dataclasses import dataclass
 from typing import Any
@@ -129,8 +130,15 @@ def _custom_env(cfg: TrainConfig, seed: int):
     return env
 
 
-def make_training_env(cfg: TrainConfig, nominal: NominalModel | None, seed: int, *, video: bool = False):
+def make_training_env(
+    cfg: TrainConfig, nominal: NominalModel | None, seed: int, *, video: bool = False,
+    batch: int | None = None,
+):  # fmt: skip
     """The residual env: base env seeded with ``seed``, ProMP nominal, the adaptation's gate, composition.
+
+    ``batch=N`` (``env=ubongo`` only) builds it over a TorchRL ``SerialEnv`` of ``N`` Ubongo envs, the
+    transforms on top: a batched evaluation runs the policy and the transforms once per step for ``N``
+    episodes (:func:`~torchrl_residual.training.evaluation.evaluate`).
 
     Returns:
         a ``TransformedEnv`` whose agent-side action is the 6-D residual and whose ``observation`` is
@@ -143,11 +151,14 @@ def make_training_env(cfg: TrainConfig, nominal: NominalModel | None, seed: int,
     if cfg.env.name == "custom":
         return _custom_env(cfg, seed)
     res = cfg.residual
-    base = _base_env(cfg, seed, from_pixels=video)
+    if batch is None:
+        base = one = _base_env(cfg, seed, from_pixels=video)
+    else:
+        base, one = _batched_base_env(cfg, seed, batch)
     prompnominal = ProMPNominal(
         nominal.promp,
         nominal.orientation,
-        grasp=grasp_pose(base),
+        grasp=grasp_pose(one),
         nominal_steps=res.nominal_steps,
         cond_std=res.cond_std,
     )
@@ -159,13 +170,26 @@ def make_training_env(cfg: TrainConfig, nominal: NominalModel | None, seed: int,
         policy_obs_keys=("ee_pose",),
         include_phase=res.include_phase,
     )
-    _, ee_goal, pose_scale = goal_frames(base, res.obs_position_scale, res.obs_orientation_scale)
+    _, ee_goal, pose_scale = goal_frames(one, res.obs_position_scale, res.obs_orientation_scale)
     loc, scale = ee_goal, pose_scale
     if res.include_phase:  # the phase is seen as it is
         loc, scale = torch.cat([loc, torch.zeros(1)]), torch.cat([scale, torch.ones(1)])
     env.append_transform(ObservationNorm(loc=loc, scale=scale, in_keys=["observation"], standard_normal=True))
     env.set_seed(seed)
     return env
+
+
+def _batched_base_env(cfg: TrainConfig, seed: int, batch: int):
+    """A started ``SerialEnv`` of ``batch`` Ubongo envs and its first env (for the grasp and the goal)."""
+    from torchrl.envs import SerialEnv
+
+    if cfg.env.name != "ubongo":
+        raise ValueError(f"batch: a batched residual env needs env=ubongo, got env={cfg.env.name}")
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        raise ValueError(f"batch: expected a positive integer, got {batch!r}")
+    base = SerialEnv(batch, functools.partial(_base_env, cfg, seed, False))
+    base.start()
+    return base, base._envs[0]
 
 
 def grasp_pose(base) -> torch.Tensor | None:

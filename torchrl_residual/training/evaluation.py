@@ -2,8 +2,14 @@
 
 Every evaluation re-seeds the eval env with the same ``eval.seed`` and runs ``eval.episodes`` episodes
 one after the other, so every strategy, every training seed and every evaluation point sees the same N
-start poses. The policy acts with its mean (``ExplorationType.DETERMINISTIC``: ``tanh(loc)``). Metrics,
-averaged over the episodes:
+start poses. A batched eval env (:func:`~torchrl_residual.training.envs.make_training_env` with
+``batch=B``, a ``SerialEnv`` of Ubongo envs under the transforms) runs the same starts ``B`` at a time:
+env ``j`` of round ``r`` starts at episode ``r B + j`` of the sequence (``UbongoEnv.seek_episode``), and the
+batch steps until all its episodes are done (TorchRL's partial steps), so the policy and the transforms run
+once per step for ``B`` episodes. The episodes are the sequential ones: the same starts, successes and steps;
+the transforms' float32 arithmetic over a batch rounds differently from one row, so returns and poses agree
+to rounding (``tests/test_evaluation_batched.py``). The policy acts with its mean
+(``ExplorationType.DETERMINISTIC``: ``tanh(loc)``). Metrics, averaged over the episodes:
 
 * ``eval/success_rate``: fraction of episodes that terminated with success (5 mm and 5 degrees);
 * ``eval/steps_to_success``: policy steps until termination, the episode limit (100) when it never succeeds;
@@ -33,6 +39,8 @@ def episode_limit(env: EnvBase) -> int:
         if isinstance(transform, StepCounter) and transform.max_steps is not None:
             return int(transform.max_steps)
     base = getattr(env, "base_env", env)
+    if getattr(base, "_envs", None):  # a batched env (SerialEnv): its first env's length
+        base = base._envs[0]
     config = getattr(base, "config", None)
     if config is not None and hasattr(config, "max_steps"):
         return int(config.max_steps)
@@ -86,6 +94,42 @@ def new_starts(env: EnvBase, policy: Callable, episodes: int, seed: int) -> dict
     return out
 
 
+def _episode_envs(env: EnvBase) -> list:
+    """The Ubongo envs of a batched eval env (a ``TransformedEnv`` over a ``SerialEnv``)."""
+    base = env
+    while hasattr(base, "base_env"):
+        base = base.base_env
+    envs = getattr(base, "_envs", None)
+    if not envs or not all(hasattr(e, "seek_episode") for e in envs):
+        raise ValueError(
+            f"env: a batched evaluation needs a SerialEnv of envs with seek_episode (UbongoEnv), got "
+            f"{type(base).__name__}"
+        )
+    return envs
+
+
+def _until_done(rollout: TensorDictBase) -> TensorDictBase:
+    """One env's steps of a batched rollout ``[T]`` up to its first done (the rest are skipped steps)."""
+    done = rollout.get(("next", "done")).reshape(-1)  # [T]
+    return rollout[: int(done.float().argmax()) + 1] if bool(done.any()) else rollout
+
+
+def _batched_episodes(env: EnvBase, policy: Callable, episodes: int, seed: int, limit: int) -> list[dict]:
+    envs = _episode_envs(env)
+    per_episode = []
+    for first in range(0, episodes, len(envs)):
+        for j, sub in enumerate(envs):
+            sub.seek_episode(seed, first + j)
+        rollout = env.rollout(limit, policy, break_when_any_done=False, break_when_all_done=True)  # [B, T]
+        if any(sub.reset_draws != 1 for sub in envs):  # a retried start shifts the sequence after it
+            raise RuntimeError(
+                "evaluate: a start was drawn twice (composer retried a reset); evaluate unbatched"
+            )
+        for j in range(min(len(envs), episodes - first)):
+            per_episode.append(episode_metrics(_until_done(rollout[j]), limit))
+    return per_episode
+
+
 def evaluate(
     env: EnvBase,
     policy: Callable,
@@ -95,7 +139,8 @@ def evaluate(
     """Run ``episodes`` deterministic episodes from the starts fixed by ``seed``; averaged metrics.
 
     Args:
-        env: the residual eval env (unbatched).
+        env: the residual eval env: unbatched (episodes one after the other), or batched ``[B]`` over a
+            ``SerialEnv`` of Ubongo envs (``B`` episodes at a time, the same starts).
         policy: the actor (or :func:`zero_residual_policy`).
         episodes: number of episodes, >= 1.
         seed: the eval seed; the env is re-seeded with it first, so the starts are the same at every call.
@@ -107,12 +152,15 @@ def evaluate(
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes: expected a positive integer, got {episodes!r}")
     limit = episode_limit(env)
-    env.set_seed(seed)
     per_episode = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(episodes):
-            rollout = env.rollout(limit, policy, break_when_any_done=True)
-            per_episode.append(episode_metrics(rollout, limit))
+        if env.batch_size.numel() > 1:
+            per_episode = _batched_episodes(env, policy, episodes, seed, limit)
+        else:
+            env.set_seed(seed)
+            for _ in range(episodes):
+                rollout = env.rollout(limit, policy, break_when_any_done=True)
+                per_episode.append(episode_metrics(rollout, limit))
     n = len(per_episode)
     return {
         "eval/success_rate": sum(e["success"] for e in per_episode) / n,

@@ -140,6 +140,12 @@ def _record_video(cfg: TrainConfig, nominal: NominalModel, policy, media: RunMed
         env.close(raise_if_closed=False)
 
 
+def _eval_batch(cfg: TrainConfig) -> int | None:
+    """The eval env's batch (``eval.batch``, at most the episodes of one evaluation); ``None``: unbatched."""
+    batch = min(cfg.eval.batch, cfg.eval.episodes)
+    return batch if cfg.env.name == "ubongo" and batch > 1 else None
+
+
 def _median_open_step(episodes: list[dict]) -> float | None:
     """The median over the final evaluation's episodes of the step at which the gate opened."""
     steps = [e["gate_open_step"] for e in episodes if e.get("gate_open_step") is not None]
@@ -162,7 +168,7 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
     media.log_image("learning_curves", curves, step)
     if nominal is not None:  # the ProMP (env=custom has its own nominal)
         eval_env.set_seed(cfg.eval.seed)
-        start = eval_env.reset()["interest_pose"][..., :3].reshape(-1)  # the first eval start [3]
+        start = eval_env.reset()["interest_pose"][..., :3].reshape(-1, 3)[0]  # the first eval start [3]
         try:
             media.log_image(
                 "promp", plot_promp(nominal, start, cfg.residual.cond_std, run_dir / "promp.png"), step
@@ -239,7 +245,7 @@ def train(
     env = make_training_env(cfg, nominal, seed=cfg.seed)
     reset_state = ResetRandomState()  # the env's random state before its last reset, for checkpoints
     env.append_transform(reset_state)
-    eval_env = make_training_env(cfg, nominal, seed=ev.seed)
+    eval_env = make_training_env(cfg, nominal, seed=ev.seed, batch=_eval_batch(cfg))
     history = MetricsHistory(run_dir / "metrics.csv")
     episode_log = MetricsHistory(run_dir / "episodes.csv")
     exp_name = f"{cfg.adaptation.name}_seed{cfg.seed}"
