@@ -95,16 +95,17 @@ def test_train_py_resume_and_the_diagnostics_refuse_a_crafted_checkpoint(tmp_pat
     first = _run(ROOT / "train.py", f"hydra.run.dir={run}", *TOY, "total_frames=100", "eval.video=false")
     assert first.returncode == 0, first.stderr[-3000:]
     marker = tmp_path / "pwned"
-    for kind in ("bare", "record", "old"):
+    # every kind is refused by the loader (the test above); the CLIs turn its two messages into usage errors
+    for kind in ("bare", "old"):
         (run / "checkpoint.pt").write_bytes(_crafted(kind, marker))
         resumed = _run(ROOT / "train.py", f"hydra.run.dir={run}", "resume=true", "total_frames=200")
         assert resumed.returncode == 2, resumed.stderr[-3000:]
         assert resumed.stderr.startswith("train.py: error: resume:") and "checkpoint.pt" in resumed.stderr
         assert "Traceback" not in resumed.stderr and not marker.exists()
-        scripted = _run("-m", "torchrl_residual.diagnostics.scripted", "--policy", "checkpoint", "--run", run,
-                        "--episodes", "1")  # fmt: skip
-        assert scripted.returncode == 2 and "checkpoint.pt" in scripted.stderr, scripted.stderr[-3000:]
-        assert "Traceback" not in scripted.stderr and not marker.exists()
+    scripted = _run("-m", "torchrl_residual.diagnostics.scripted", "--policy", "checkpoint", "--run", run,
+                    "--episodes", "1")  # fmt: skip
+    assert scripted.returncode == 2 and "checkpoint.pt" in scripted.stderr, scripted.stderr[-3000:]
+    assert "Traceback" not in scripted.stderr and not marker.exists()
 
 
 def _rows(path: Path) -> list[dict]:

@@ -37,6 +37,7 @@ def test_the_final_policy_video_and_figures_reach_the_run_dir_and_the_wandb_run(
                 "eval.episodes=1",
                 "eval.every_frames=100",
                 "checkpoint.every_frames=0",
+                "eval.new_starts=0",
                 "agent=directional",
                 "env.video.height=48",
                 "env.video.width=64",

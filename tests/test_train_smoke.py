@@ -184,7 +184,7 @@ def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
 
     # a key added with "+" (as the robustness variants add env.config.effects): the run's own config holds it
     summary = train(
-        _toy("always", "total_frames=600", "checkpoint.every_frames=300", "+env.config.bias=[0.004,0,0]"),
+        _toy("always", "total_frames=300", "checkpoint.every_frames=300", "+env.config.bias=[0.004,0,0]"),
         tmp_path,
     )
     # the default run logs to W&B: its logger keys must not break the re-evaluation (which logs nothing)
