@@ -108,7 +108,7 @@ def test_fast_smoke_nominal_evaluates_without_learning(tmp_path):
 def test_smoke_every_adaptation_on_toy(tmp_path, adaptation):
     summary = train(_toy(adaptation, "total_frames=150"), tmp_path)
     on_disk, rows = _check_outputs(tmp_path, summary, 150)
-    assert on_disk["updates"] == 50
+    assert on_disk["updates"] == 100  # one per frame from the batch that fills the replay's first batch (100)
 
 
 def test_same_seed_same_evaluations(tmp_path):
@@ -153,7 +153,9 @@ def test_resume_after_sigkill(tmp_path):
     frames = [int(float(r["frames"])) for r in rows]
     assert frames == sorted(frames) and frames[0] == 0 and frames[-1] == 1000
     assert len(set(frames)) == len(frames)  # the history continued, no point repeated
-    assert summary["updates"] == 900  # 100 random frames, then one update per frame, across the restart
+    # no random frames: one update per frame from the collected batch (50) that fills a replay batch (100),
+    # across the restart
+    assert summary["updates"] == 950
 
 
 @pytest.mark.slow
