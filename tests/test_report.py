@@ -223,3 +223,23 @@ def test_a_rates_band_stays_within_zero_and_one():
         y = ax.collections[0].get_paths()[0].vertices[:, 1]
         assert ((y >= 0) & (y <= 1)).all() == inside  # 0.67 +- 0.47 at the first evaluation
         plt.close(fig)
+
+
+def test_a_study_through_a_hydra_launcher_skips_finished_runs_and_reports(tmp_path):
+    """``--launcher submitit_local``: each learner and strategy is one train.py multirun into the study's
+    layout; a second call runs only what has not finished, and the report reads the runs."""
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    overrides = [o for o in TOY if not o.startswith(("logger", "progress", "total_frames"))]
+    out = tmp_path / "study"
+    args = ["--out", str(out), "--agents", "sac", "--strategies", "always", "--frames", "40",
+            "--launcher", "submitit_local", *overrides]  # fmt: skip
+    first = study_main([*args[:6], "--seeds", "0", *args[6:]])
+    assert first == [run_dir(out, "sac", "always", 0)]
+    done = (first[0] / "summary.json").stat().st_mtime_ns
+    paths = study_main([*args[:6], "--seeds", "0", "1", *args[6:]])
+    assert paths == [run_dir(out, "sac", "always", s) for s in (0, 1)]
+    assert (paths[0] / "summary.json").stat().st_mtime_ns == done  # finished: not run again
+    summary = json.loads((paths[1] / "summary.json").read_text())
+    assert summary["frames"] == 40 and summary["seed"] == 1 and summary["config"]["env"]["name"] == "toy"
+    tables = write_report(out, tmp_path / "report")
+    assert [r["strategy"] for r in tables["sac"]] == ["always"] and tables["sac"][0]["seeds"] == 2

@@ -27,7 +27,7 @@ from pathlib import Path
 
 from torchrl_residual.argtypes import at_least
 
-__all__ = ["STRATEGIES", "AGENTS", "run_dir", "run_dir_override", "launch", "main"]
+__all__ = ["STRATEGIES", "AGENTS", "run_dir", "run_dir_override", "launch", "launch_multirun", "main"]
 
 ROOT = Path(__file__).resolve().parents[1]
 #: The paper's strategies (``conf/adaptation``) and the learners (``conf/agent``).
@@ -71,6 +71,40 @@ def launch(path: Path, agent: str, strategy: str, seed: int, frames: int, overri
         return subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
 
 
+def launch_multirun(base: Path, agent: str, strategy: str, seeds: list[int], frames: int,
+                    overrides: list[str], launcher: str, jobs: int, video: bool = False) -> int:  # fmt: skip
+    """The runs ``<base>/seed<s>`` of one learner and strategy as one ``train.py -m`` multirun through the
+    Hydra launcher ``launcher`` (``joblib`` on this machine's cores, ``submitit_local``, ``submitit_slurm``
+    on a cluster); its exit code."""
+    base.mkdir(parents=True, exist_ok=True)
+    quote = "'" if "'" not in str(base) else '"'
+    cmd = [sys.executable, str(ROOT / "train.py"), "-m", f"hydra/launcher={launcher}",
+           f"hydra.sweep.dir={quote}{base}{quote}", "hydra.sweep.subdir=seed${seed}",
+           f"agent={agent}", f"adaptation={strategy}", f"seed={','.join(str(s) for s in seeds)}",
+           f"total_frames={frames}", "logger=csv", "progress=false", f"eval.video={str(video).lower()}",
+           *(["hydra.launcher.n_jobs=" + str(jobs)] if launcher == "joblib" else []), *overrides]  # fmt: skip
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with open(base / f"study_multirun_{'-'.join(str(s) for s in seeds)}.log", "w") as log:
+        return subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
+
+
+def _launch_multiruns(args: argparse.Namespace, settings: list[str | None]) -> None:
+    """The runs that have not finished, one multirun per learner, strategy, setting and video (the first
+    seed records the final policy's video)."""
+    for agent in args.agents:
+        for strategy in args.strategies:
+            for setting in settings:
+                dirs = {seed: run_dir(args.out, agent, strategy, seed, setting) for seed in args.seeds}
+                todo = [seed for seed, path in dirs.items() if not (path / "summary.json").exists()]
+                overrides = [*args.overrides, *([setting] if setting else [])]
+                for video in (True, False):
+                    seeds = [seed for seed in todo if (seed == args.seeds[0]) == video]
+                    if seeds:
+                        base = dirs[seeds[0]].parent
+                        launch_multirun(base, agent, strategy, seeds, args.frames, overrides, args.launcher,
+                                        args.jobs, video)  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
     parser = argparse.ArgumentParser(
         prog="python -m torchrl_residual.study", description=__doc__.splitlines()[0]
@@ -83,6 +117,10 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--jobs", type=at_least(1), default=2, help="runs at a time (one per core)")
     parser.add_argument("--sweep", type=sweep_values, default=None, metavar="KEY=V1,V2",
                         help="an ablation: every run once per value of one config key")  # fmt: skip
+    parser.add_argument("--launcher", default=None, metavar="NAME",
+                        help="hand the runs to a Hydra launcher (hydra/launcher=NAME: joblib, "
+                             "submitit_local, submitit_slurm), a train.py multirun per learner and "
+                             "strategy")  # fmt: skip
     parser.add_argument("overrides", nargs="*", help="Hydra overrides for every run")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -104,8 +142,12 @@ def main(argv: list[str] | None = None) -> list[Path]:
         return launch(path, agent, strategy, seed, args.frames, overrides, video=seed == args.seeds[0])
 
     paths = [run_dir(args.out, a, s, seed, x) for a, s, seed, x in runs]
-    with ThreadPoolExecutor(args.jobs) as pool:
-        codes = list(pool.map(one, runs))
+    if args.launcher is None:
+        with ThreadPoolExecutor(args.jobs) as pool:
+            codes = list(pool.map(one, runs))
+    else:
+        _launch_multiruns(args, settings)
+        codes = [0 if (p / "summary.json").exists() else 1 for p in paths]
     failed = [str(p) for p, c in zip(paths, codes) if c != 0]
     if failed:
         parser.exit(1, f"failed runs (see their study_run.log): {', '.join(failed)}\n")
