@@ -9,7 +9,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
-from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_residual.geometry import axis_angle_to_quat
 from torchrl_residual.training import load_checkpoint, train, validate_config
@@ -436,64 +435,3 @@ def test_the_store_fits_the_offset_to_its_episodes_rewards_and_skips_unstable_st
     restored.load_state_dict(store.state_dict())
     torch.testing.assert_close(restored.offset, store.offset)
     assert len(restored.raw) == 1
-
-
-class _Constant(torch.nn.Module):
-    def __init__(self, value):
-        super().__init__()
-        self.value = torch.tensor(value)
-
-    def forward(self, observation):
-        return self.value.expand(*observation.shape[:-1], 6)
-
-
-class _Closeness(torch.nn.Module):
-    """Q(s, a) = -||a - c||^2 with c = observation[..., :6]: the critics prefer the action nearer c."""
-
-    def __init__(self):
-        super().__init__()
-        self.scale = torch.nn.Parameter(torch.ones(()))
-
-    def forward(self, observation, action):
-        return -self.scale * (action - observation[..., :6]).pow(2).sum(-1, keepdim=True)
-
-
-def test_the_proposal_step_takes_the_action_the_critics_value_higher():
-    from tensordict.nn import TensorDictModule
-    from torchrl.modules import ValueOperator
-
-    from torchrl_residual.training.sac import ProposalPolicy
-
-    actor = TensorDictModule(_Constant([0.5] * 6), ["observation"], ["action"])
-    reference = TensorDictModule(_Constant([-0.5] * 6), ["observation"], ["action"])
-    qvalue = ValueOperator(_Closeness(), in_keys=["observation", "action"])
-    params = TensorDict.from_modules(qvalue, qvalue, as_module=True)  # [2, ...]: the twin critics
-    with torch.no_grad():
-        params["module", "scale"][1] = 2.0  # the second critic is the lower one: its min is taken
-    policy = ProposalPolicy(actor, reference, qvalue, params)
-    obs = torch.zeros(3, 7)
-    obs[0, :6], obs[1, :6] = 0.4, -0.4  # near the actor's action, near the reference's; the third: a tie
-    out = policy(TensorDict(observation=obs, batch_size=[3]))
-    assert out["reference_acts"].squeeze(-1).tolist() == [False, True, False]  # a tie goes to the actor
-    assert out["action"][:, 0].tolist() == [0.5, -0.5, 0.5]
-    assert policy.min_q(obs[:1], torch.full((1, 6), 0.5)).item() == pytest.approx(-2 * 6 * 0.01)
-
-
-def test_the_default_learner_proposes_the_directional_policy_and_checkpoints_it():
-    torch.manual_seed(0)
-    cfg = SACDirectionalConfig(batch_size=8, buffer_size=100, target=TargetConfig(interest_offset="none"))
-    spec, goal = Bounded(-1.0, 1.0, shape=(6,)), _pose([0, 0, 0])
-    learner = SACDirectionalLearner(cfg, 3, spec, MAX_DELTA, goal, goal)
-    assert cfg.proposal == "directional" and learner.policy is learner.eval_policy
-    with torch.no_grad():
-        learner.reference.eval_policy.module.mlp[-1].bias.fill_(0.3)
-    state = learner.state_dict()
-    again = SACDirectionalLearner(cfg, 3, spec, MAX_DELTA, goal, goal)
-    again.load_state_dict(state)
-    obs = TensorDict(observation=torch.randn(4, 3), batch_size=[4])
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        a, b = learner.eval_policy(obs.clone()), again.eval_policy(obs.clone())
-    assert torch.equal(a["action"], b["action"]) and torch.equal(a["reference_acts"], b["reference_acts"])
-    off = SACDirectionalLearner(SACDirectionalConfig(proposal="none", target=cfg.target), 3, spec, MAX_DELTA,
-                                goal, goal)  # fmt: skip
-    assert off.reference is None and off.policy is off.actor

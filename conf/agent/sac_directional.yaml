@@ -14,7 +14,6 @@ agent:
   fixed_alpha: true
   init_scale: 0.1           # the policy's initial std (before the tanh), as the directional learner's noise
   init_random_frames: 0     # the policy acts from the first frame (its mean starts at the zero residual)
-  proposal: directional     # IBRL: the directional learner's policy proposes too, the critics pick | none
   target:
     reference: interest_goal
     lead: 5

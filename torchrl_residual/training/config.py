@@ -292,8 +292,6 @@ class SACDirectionalConfig(SACConfig):
     fixed_alpha: bool = True
     init_scale: float = bounded(0.1, gt=1e-4)
     init_random_frames: int = bounded(0, ge=0)
-    # IBRL's proposal step: the directional learner's policy also proposes, the critics pick ("none": off)
-    proposal: str = one_of("directional", ("directional", "none"))
     target: TargetConfig = field(default_factory=TargetConfig)
 
 

@@ -340,16 +340,6 @@ class DirectionalLearner:
         finished = self.targets.add(data)
         if finished == 0 or len(self.targets) == 0:
             return {}
-        loss = self.refit(finished)
-        return {
-            "loss_directional": loss,
-            "stored_targets": float(len(self.targets)),
-            **self.targets.metrics(),
-        }
-
-    def refit(self, finished: int) -> float:
-        """``finished`` times ``cfg.updates_per_episode`` Adam steps onto the stored targets, then the
-        averaged policy's step towards the refit one; returns the last step's loss."""
         n, size = finished * self.cfg.updates_per_episode, self.cfg.batch_size
         # the n batches in one draw: the same indices as n draws of one batch, at one sampling call's cost
         batches = self.targets.sample(n * size).reshape(n, size).to(self.device)
@@ -364,7 +354,11 @@ class DirectionalLearner:
             with torch.no_grad():
                 for averaged, live in zip(self.eval_policy.parameters(), self.actor.parameters()):
                     averaged.lerp_(live, 1.0 - (1.0 - self.cfg.average) ** finished)
-        return loss.item()
+        return {
+            "loss_directional": loss.item(),
+            "stored_targets": float(len(self.targets)),
+            **self.targets.metrics(),
+        }
 
     def state_dict(self, keep_replay: bool = True) -> dict:
         return {

@@ -17,18 +17,18 @@ optimised by one Adam at ``3e-4`` (Adam's step is per parameter, so this is the 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase
+from tensordict import TensorDictBase
+from tensordict.nn import NormalParamExtractor, TensorDictModule
 from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
-from .config import DirectionalConfig, SACConfig, SACDirectionalConfig
-from .directional import DirectionalLearner, DirectionalTargets
+from .config import SACConfig, SACDirectionalConfig
+from .directional import DirectionalTargets
 from .replay import make_replay_buffer, prepare_for_replay
 
-__all__ = ["make_sac_modules", "make_loss", "SACLearner", "SACDirectionalLearner", "ProposalPolicy"]
+__all__ = ["make_sac_modules", "make_loss", "SACLearner", "SACDirectionalLearner"]
 
 #: Lower bound of the policy's standard deviation (before the tanh).
 SCALE_LB = 1e-4
@@ -200,51 +200,6 @@ class SACLearner:
         self.updates = state["updates"]
 
 
-class ProposalPolicy(TensorDictModuleBase):
-    r"""IBRL's proposal step (Hu et al. 2023, "Imitation Bootstrapped Reinforcement Learning"): the SAC actor
-    and a reference policy each propose an action, and the one the twin critics value higher acts,
-
-    .. math::
-        a = \arg\max_{a \in \{a_\theta(s),\, a_\text{ref}(s)\}} \min_{j=1,2} Q_j(s, a).
-
-    Under TorchRL's ``RANDOM`` exploration both proposals explore (the actor samples its squashed Gaussian,
-    the reference adds its own noise); under ``DETERMINISTIC`` both are their means. Writes ``action``
-    ``[*B, 6]`` and ``reference_acts`` ``[*B, 1]`` (bool: the reference's action was taken); ties go to the
-    actor.
-
-    Args:
-        actor: SAC's :class:`~torchrl.modules.ProbabilisticActor` (``observation`` -> ``action``).
-        reference: the reference policy (``observation`` -> ``action``).
-        qvalue: the critics' module (``observation``, ``action`` -> ``state_action_value``), evaluated with
-            each set of ``qvalue_params`` (``[2, ...]``, ``SACLoss.qvalue_network_params``).
-    """
-
-    def __init__(self, actor, reference, qvalue: TensorDictModule, qvalue_params: TensorDictBase):
-        super().__init__()
-        self.actor, self.reference, self.qvalue, self.qvalue_params = actor, reference, qvalue, qvalue_params
-        self.in_keys, self.out_keys = ["observation"], ["action", "reference_acts"]
-
-    def min_q(self, observation: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``min_j Q_j(s, a)`` ``[*B, 1]`` of the twin critics."""
-        td = TensorDict(observation=observation, action=action, batch_size=observation.shape[:-1])
-        values = []
-        for params in self.qvalue_params.unbind(0):
-            with params.to_module(self.qvalue):
-                values.append(self.qvalue(td.copy())["state_action_value"])
-        return torch.stack(values).amin(0)
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict = self.actor(tensordict)
-        observation = tensordict["observation"]
-        reference = self.reference(TensorDict(observation=observation, batch_size=tensordict.batch_size))
-        proposals = (tensordict["action"], reference["action"])  # ([*B, 6], [*B, 6])
-        with torch.no_grad():
-            reference_acts = self.min_q(observation, proposals[1]) > self.min_q(observation, proposals[0])
-        tensordict.set("action", torch.where(reference_acts, proposals[1], proposals[0]))
-        tensordict.set("reference_acts", reference_acts)
-        return tensordict
-
-
 class SACDirectionalLearner(SACLearner):
     r"""The paper's SAC with the directional target in the actor's loss (in the spirit of TD3+BC):
 
@@ -256,13 +211,8 @@ class SACDirectionalLearner(SACLearner):
     (:class:`~torchrl_residual.training.directional.DirectionalTargets`) and :math:`\mu` the actor's mean.
     The term supplies the action gradient the critic cannot; SAC's losses and replay are unchanged.
 
-    With ``cfg.proposal = "directional"`` (the default) the directional learner's policy
-    (:class:`~torchrl_residual.training.directional.DirectionalLearner` with its defaults, refit on the same
-    targets after each episode) proposes an action beside the actor, and the critics pick the one that acts
-    (:class:`ProposalPolicy`), in training and in evaluation.
-
     Args:
-        cfg: SAC's config plus ``weight`` (lambda), ``proposal`` and the ``target``.
+        cfg: SAC's config plus ``weight`` (lambda) and the ``target``.
         obs_dim, action_spec, device: as :class:`SACLearner`.
         max_delta: the residual range per axis ``[6]``.
         goal, ee_goal: the interest object's and the end-effector's goal poses ``[7]``.
@@ -274,18 +224,6 @@ class SACDirectionalLearner(SACLearner):
                  device: torch.device | str = "cpu", reward_model=None):  # fmt: skip
         super().__init__(cfg, obs_dim, action_spec, device)
         self.targets = DirectionalTargets(cfg.target, max_delta, goal, ee_goal, reward_model)
-        self.reference = None
-        if cfg.proposal == "directional":
-            self.reference = DirectionalLearner(
-                DirectionalConfig(target=cfg.target), obs_dim, action_spec, max_delta, goal, ee_goal, device,
-                reward_model,
-            )  # fmt: skip
-            self.reference.targets = self.targets  # one store of targets for both
-            loss = self.loss
-            proposal = ProposalPolicy(
-                self.actor, self.reference.policy, loss.qvalue_network, loss.qvalue_network_params
-            )
-            self.policy = self.eval_policy = proposal
 
     def actor_loss_extra(self) -> torch.Tensor | None:
         if len(self.targets) == 0 or self.cfg.weight == 0:
@@ -295,27 +233,16 @@ class SACDirectionalLearner(SACLearner):
         return self.cfg.weight * (torch.tanh(loc) - batch["target"]).pow(2).sum(-1).mean()
 
     def learn(self, data: TensorDictBase, frames: int) -> dict[str, float]:
-        finished = self.targets.add(data)
-        reference = {}
-        if self.reference is not None:
-            acts = data.get("reference_acts", None)  # absent from uniform random frames
-            if acts is not None:
-                reference["reference_acts"] = float(acts.float().mean())
-            if finished and len(self.targets):
-                reference["loss_reference"] = self.reference.refit(finished)
+        self.targets.add(data)
         metrics = super().learn(data, frames)
-        return {**metrics, **reference, **self.targets.metrics()} if metrics else metrics
+        return {**metrics, **self.targets.metrics()} if metrics else metrics
 
     def state_dict(self, keep_replay: bool = True) -> dict:
         state = super().state_dict(keep_replay)
         state["targets"] = self.targets.state_dict() if keep_replay else None
-        if self.reference is not None:  # its targets are the ones above
-            state["reference"] = self.reference.state_dict(keep_replay=False)
         return state
 
     def load_state_dict(self, state: dict) -> None:
         super().load_state_dict(state)
         if state.get("targets") is not None:
             self.targets.load_state_dict(state["targets"])
-        if self.reference is not None:
-            self.reference.load_state_dict(state["reference"])
