@@ -99,7 +99,7 @@ def _episode_envs(env: EnvBase) -> list:
     base = env
     while hasattr(base, "base_env"):
         base = base.base_env
-    envs = getattr(base, "_envs", None)
+    envs = getattr(base, "_envs", None)  # a SerialEnv's envs (TorchRL 0.14 keeps them there once started)
     if not envs or not all(hasattr(e, "seek_episode") for e in envs):
         raise ValueError(
             f"env: a batched evaluation needs a SerialEnv of envs with seek_episode (UbongoEnv), got "
