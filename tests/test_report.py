@@ -226,19 +226,21 @@ def test_a_rates_band_stays_within_zero_and_one():
 
 
 def test_a_study_through_a_hydra_launcher_skips_finished_runs_and_reports(tmp_path):
-    """``--launcher submitit_local``: each learner and strategy is one train.py multirun into the study's
-    layout; a second call runs only what has not finished, and the report reads the runs."""
+    """``--launcher submitit_local``: the runs that have not finished go to one train.py multirun per learner
+    and strategy, into the study's layout; a finished run is not run again, and the report reads them all."""
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
     overrides = [o for o in TOY if not o.startswith(("logger", "progress", "total_frames"))]
     out = tmp_path / "study"
-    args = ["--out", str(out), "--agents", "sac", "--strategies", "always", "--frames", "40",
-            "--launcher", "submitit_local", *overrides]  # fmt: skip
-    first = study_main([*args[:6], "--seeds", "0", *args[6:]])
-    assert first == [run_dir(out, "sac", "always", 0)]
-    done = (first[0] / "summary.json").stat().st_mtime_ns
-    paths = study_main([*args[:6], "--seeds", "0", "1", *args[6:]])
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):  # seed 0 has finished
+        cfg = compose("config", overrides=[*overrides, "logger=none", "progress=false", "total_frames=40",
+                                           "agent=sac", "adaptation=always", "seed=0"])  # fmt: skip
+    train(cfg, run_dir(out, "sac", "always", 0))
+    done = (run_dir(out, "sac", "always", 0) / "summary.json").stat().st_mtime_ns
+    paths = study_main(["--out", str(out), "--agents", "sac", "--strategies", "always", "--frames", "40",
+                        "--seeds", "0", "1", "--launcher", "submitit_local", *overrides])  # fmt: skip
     assert paths == [run_dir(out, "sac", "always", s) for s in (0, 1)]
     assert (paths[0] / "summary.json").stat().st_mtime_ns == done  # finished: not run again
+    assert list(paths[0].parent.glob("study_multirun_*.log")) == [paths[0].parent / "study_multirun_1.log"]
     summary = json.loads((paths[1] / "summary.json").read_text())
     assert summary["frames"] == 40 and summary["seed"] == 1 and summary["config"]["env"]["name"] == "toy"
     tables = write_report(out, tmp_path / "report")
