@@ -41,11 +41,25 @@ def run_dir(out: Path, agent: str, strategy: str, seed: int, setting: str | None
     return (base if setting is None else base / setting) / f"seed{seed}"
 
 
-def run_dir_override(path: Path) -> str:
-    """``hydra.run.dir=<path>`` quoted for Hydra's override grammar, which refuses a bare ``=`` in a value
-    (an ablation's ``<key>=<value>`` folder)."""
+def run_dir_override(path: Path, key: str = "hydra.run.dir") -> str:
+    """``<key>=<path>`` quoted for Hydra's override grammar, which refuses a bare ``=`` in a value (an
+    ablation's ``<key>=<value>`` folder)."""
     quote = "'" if "'" not in str(path) else '"'
-    return f"hydra.run.dir={quote}{path}{quote}"
+    return f"{key}={quote}{path}{quote}"
+
+
+def _train_command(agent: str, strategy: str, frames: int, video: bool, *flags: str) -> list[str]:
+    """``train.py [flags]`` and the overrides every study run gets (the seed and the run dir aside)."""
+    return [sys.executable, str(ROOT / "train.py"), *flags, f"agent={agent}", f"adaptation={strategy}",
+            f"total_frames={frames}", "logger=csv", "progress=false",
+            f"eval.video={str(video).lower()}"]  # fmt: skip
+
+
+def _run_logged(cmd: list[str], log_path: Path) -> int:
+    """Run ``cmd`` from the repository root on one thread, its output into ``log_path``; its exit code."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with open(log_path, "w") as log:
+        return subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
 
 
 def sweep_values(text: str) -> tuple[str, list[str]]:
@@ -63,12 +77,8 @@ def launch(path: Path, agent: str, strategy: str, seed: int, frames: int, overri
     if (path / "summary.json").exists():
         return 0
     path.mkdir(parents=True, exist_ok=True)
-    cmd = [sys.executable, str(ROOT / "train.py"), f"agent={agent}", f"adaptation={strategy}", f"seed={seed}",
-           f"total_frames={frames}", "logger=csv", "progress=false", f"eval.video={str(video).lower()}",
-           run_dir_override(path), *overrides]  # fmt: skip
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    with open(path / "study_run.log", "w") as log:
-        return subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
+    cmd = [*_train_command(agent, strategy, frames, video), f"seed={seed}", run_dir_override(path)]
+    return _run_logged([*cmd, *overrides], path / "study_run.log")
 
 
 def launch_multirun(base: Path, agent: str, strategy: str, seeds: list[int], frames: int,
@@ -77,15 +87,12 @@ def launch_multirun(base: Path, agent: str, strategy: str, seeds: list[int], fra
     Hydra launcher ``launcher`` (``joblib`` on this machine's cores, ``submitit_local``, ``submitit_slurm``
     on a cluster); its exit code."""
     base.mkdir(parents=True, exist_ok=True)
-    quote = "'" if "'" not in str(base) else '"'
-    cmd = [sys.executable, str(ROOT / "train.py"), "-m", f"hydra/launcher={launcher}",
-           f"hydra.sweep.dir={quote}{base}{quote}", "hydra.sweep.subdir=seed${seed}",
-           f"agent={agent}", f"adaptation={strategy}", f"seed={','.join(str(s) for s in seeds)}",
-           f"total_frames={frames}", "logger=csv", "progress=false", f"eval.video={str(video).lower()}",
-           *(["hydra.launcher.n_jobs=" + str(jobs)] if launcher == "joblib" else []), *overrides]  # fmt: skip
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    with open(base / f"study_multirun_{'-'.join(str(s) for s in seeds)}.log", "w") as log:
-        return subprocess.run(cmd, cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT).returncode
+    names = [str(s) for s in seeds]
+    cmd = [*_train_command(agent, strategy, frames, video, "-m"), f"hydra/launcher={launcher}",
+           run_dir_override(base, "hydra.sweep.dir"), "hydra.sweep.subdir=seed${seed}",
+           f"seed={','.join(names)}", *([f"hydra.launcher.n_jobs={jobs}"] if launcher == "joblib" else []),
+           *overrides]  # fmt: skip
+    return _run_logged(cmd, base / f"study_multirun_{'-'.join(names)}.log")
 
 
 def _launch_multiruns(args: argparse.Namespace, settings: list[str | None]) -> None:

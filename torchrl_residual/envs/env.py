@@ -93,7 +93,6 @@ class UbongoEnv(EnvBase):
             max_reset_attempts=3,
         )
         self.composer_env.reset()  # compiles the model: the grasp and the target frame become known
-        self.reset_draws = 1  # episode seeds the last reset drew (more than 1: composer retried the start)
         self._last_reward = 0.0
         self._make_specs()
 
@@ -164,7 +163,6 @@ class UbongoEnv(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         self.task.start_draws = 0
         timestep = self.composer_env.reset()
-        self.reset_draws = self.task.start_draws
         out = self._observation(timestep.observation)
         false = torch.zeros(1, dtype=torch.bool)
         out.update(done=false, terminated=false.clone(), truncated=false.clone())
@@ -191,6 +189,11 @@ class UbongoEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             self.composer_env.random_state.seed(seed)
+
+    @property
+    def reset_draws(self) -> int:
+        """The episode seeds the last reset drew: 1, more where composer retried a failed start."""
+        return self.task.start_draws
 
     def seek_episode(self, seed: int, episode: int) -> None:
         """Seed the start poses with ``seed`` and skip ``episode`` starts without running them.

@@ -114,7 +114,7 @@ class UbongoInsertion(composer.Task):
         self._high = np.array([*config.workspace.high, 1.0, 1.0, 1.0, 1.0])
         self._goal = GOAL_POSE.numpy().copy()  # [7] float64, the inserted pose of I in T
         self.controller: CartesianImpedanceController | None = None
-        self.start_draws = 0  # episode seeds drawn since the env last counted (UbongoEnv._reset)
+        self.start_draws = 0  # episode seeds drawn since UbongoEnv._reset zeroed it (its reset_draws)
         self._x_wt = IDENTITY_POSE.copy()  # world pose of the target frame, set after compile
         self._x_tw = IDENTITY_POSE.copy()
         self._true_grasp = IDENTITY_POSE.copy()

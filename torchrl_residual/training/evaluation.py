@@ -39,8 +39,9 @@ def episode_limit(env: EnvBase) -> int:
         if isinstance(transform, StepCounter) and transform.max_steps is not None:
             return int(transform.max_steps)
     base = getattr(env, "base_env", env)
-    if getattr(base, "_envs", None):  # a batched env (SerialEnv): its first env's length
-        base = base._envs[0]
+    envs = _sub_envs(env)
+    if envs:  # a batched env: its first env's length
+        base = envs[0]
     config = getattr(base, "config", None)
     if config is not None and hasattr(config, "max_steps"):
         return int(config.max_steps)
@@ -94,16 +95,20 @@ def new_starts(env: EnvBase, policy: Callable, episodes: int, seed: int) -> dict
     return out
 
 
+def _sub_envs(env: EnvBase) -> list:
+    """The envs of the ``SerialEnv`` under ``env``'s transforms (none for an unbatched env)."""
+    while hasattr(env, "base_env"):
+        env = env.base_env
+    return list(getattr(env, "_envs", None) or [])  # TorchRL 0.14's SerialEnv keeps them there once started
+
+
 def _episode_envs(env: EnvBase) -> list:
     """The Ubongo envs of a batched eval env (a ``TransformedEnv`` over a ``SerialEnv``)."""
-    base = env
-    while hasattr(base, "base_env"):
-        base = base.base_env
-    envs = getattr(base, "_envs", None)  # a SerialEnv's envs (TorchRL 0.14 keeps them there once started)
+    envs = _sub_envs(env)
     if not envs or not all(hasattr(e, "seek_episode") for e in envs):
         raise ValueError(
-            f"env: a batched evaluation needs a SerialEnv of envs with seek_episode (UbongoEnv), got "
-            f"{type(base).__name__}"
+            "env: a batched evaluation needs a SerialEnv of envs with seek_episode (UbongoEnv), got "
+            f"{type(env).__name__} of batch {tuple(env.batch_size)}"
         )
     return envs
 
