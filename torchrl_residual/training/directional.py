@@ -31,7 +31,7 @@ import copy
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictSequential
 from torch import nn
 from torchrl.data import TensorDictReplayBuffer, TensorSpec, TensorStorage
 from torchrl.modules import MLP, AdditiveGaussianModule
@@ -47,6 +47,7 @@ from torchrl_residual.geometry import (
 
 from .checkpoint import tensordict_from_plain, tensordict_to_plain
 from .config import DirectionalConfig, TargetConfig
+from .modules import TensorModule
 from .offset import fit_interest_offset, offset_pose
 
 __all__ = ["pose_error", "directional_target", "DirectionalTargets", "DirectionalLearner"]
@@ -320,7 +321,7 @@ class DirectionalLearner:
     ):  # fmt: skip
         self.cfg, self.device = cfg, torch.device(device)
         act_dim = action_spec.shape[-1]
-        self.actor = TensorDictModule(_TanhMLP(obs_dim, act_dim, cfg.hidden), ["observation"], ["action"])
+        self.actor = TensorModule(_TanhMLP(obs_dim, act_dim, cfg.hidden), ["observation"], ["action"])
         self.actor.to(self.device)
         noise = AdditiveGaussianModule(
             action_spec.to(self.device),

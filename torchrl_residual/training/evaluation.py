@@ -22,9 +22,10 @@ from collections.abc import Callable
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase, StepCounter
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from .modules import TensorModule
 
 __all__ = ["EVAL_KEYS", "evaluate", "episode_limit", "zero_residual_policy", "episode_metrics", "new_starts"]
 
@@ -51,7 +52,7 @@ def episode_limit(env: EnvBase) -> int:
     raise ValueError(f"episode_limit: cannot tell the episode length of {type(base).__name__}")
 
 
-def zero_residual_policy(env: EnvBase) -> TensorDictModule:
+def zero_residual_policy(env: EnvBase) -> TensorModule:
     """A policy writing the zero residual: with the nominal-only gate the env then executes the nominal."""
     shape = env.full_action_spec_unbatched["action"].shape
 
@@ -59,7 +60,7 @@ def zero_residual_policy(env: EnvBase) -> TensorDictModule:
         def forward(self, obs):
             return obs.new_zeros((*obs.shape[:-1], *shape))
 
-    return TensorDictModule(_Zero(), in_keys=["observation"], out_keys=["action"])
+    return TensorModule(_Zero(), in_keys=["observation"], out_keys=["action"])
 
 
 def episode_metrics(rollout: TensorDictBase, limit: int) -> dict[str, float]:

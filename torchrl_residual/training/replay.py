@@ -1,9 +1,10 @@
 """Replay buffer of the residual transitions (paper Sec. IV-A: batch 100).
 
-The buffer stores the transitions the collector produces from the residual env: the agent's own action
-under ``action`` (the 6-D residual in [-1, 1], what :class:`~torchrl.objectives.SACLoss` trains on), never
-the composed pose, which the env stack records under ``env_action`` and the buffer drops. Per-env
-transform state that only the env needs (the conditioned ProMP weights) is dropped as well.
+The buffer stores what :class:`~torchrl.objectives.SACLoss` reads of the transitions the collector
+produces from the residual env (:data:`REPLAY_KEYS`): the observation, the agent's own action under
+``action`` (the 6-D residual in [-1, 1]), and the next observation, reward and done flags. The composed
+pose the env stack records under ``env_action``, the transforms' per-env state and the diagnostics keys
+stay out: every stored key is paid for at every sample (a collected step holds about 40 keys).
 """
 
 from __future__ import annotations
@@ -12,10 +13,18 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
-__all__ = ["make_replay_buffer", "DROPPED_KEYS", "prepare_for_replay"]
+__all__ = ["make_replay_buffer", "REPLAY_KEYS", "prepare_for_replay"]
 
-#: Keys (at the root and under ``next``) not stored: the composed env pose and the nominal's per-env state.
-DROPPED_KEYS = ("env_action", "nominal_weights", "collector")
+#: The keys stored: a transition as SACLoss and its TD(0) target read it.
+REPLAY_KEYS = (
+    "observation",
+    "action",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+    ("next", "truncated"),
+)
 
 
 def make_replay_buffer(
@@ -38,7 +47,7 @@ def make_replay_buffer(
 
 
 def prepare_for_replay(data: TensorDictBase, action_dim: int | None = None) -> TensorDictBase:
-    """Flatten a collected batch ``[*B, T]`` to ``[N]`` transitions and drop :data:`DROPPED_KEYS`.
+    """Flatten a collected batch ``[*B, T]`` to ``[N]`` transitions of the :data:`REPLAY_KEYS` it has.
 
     Raises:
         ValueError: if ``action`` is missing or its last dimension is not ``action_dim``.
@@ -50,6 +59,4 @@ def prepare_for_replay(data: TensorDictBase, action_dim: int | None = None) -> T
         raise ValueError(
             f"replay: 'action' must be the {action_dim}-D residual, got last dim {action.shape[-1]}"
         )
-    drop = [k for k in DROPPED_KEYS if k in data.keys()]
-    drop += [("next", k) for k in DROPPED_KEYS if ("next", k) in data.keys(True)]
-    return data.exclude(*drop).reshape(-1)
+    return data.select(*REPLAY_KEYS, strict=False).reshape(-1)

@@ -18,14 +18,15 @@ from __future__ import annotations
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from tensordict.nn import NormalParamExtractor
 from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from .config import SACConfig, SACDirectionalConfig
 from .directional import DirectionalTargets
+from .modules import TensorModule
 from .replay import make_replay_buffer, prepare_for_replay
 
 __all__ = ["make_sac_modules", "make_loss", "SACLearner", "SACDirectionalLearner"]
@@ -47,7 +48,7 @@ def _action_leaf(action_spec: TensorSpec) -> Bounded:
 
 def make_sac_modules(
     cfg: SACConfig, obs_dim: int, action_spec: TensorSpec, obs_key: str = "observation"
-) -> tuple[ProbabilisticActor, ValueOperator]:
+) -> tuple[ProbabilisticActor, TensorModule]:
     """The residual actor and one Q network (paper Sec. IV-A: ``cfg.hidden`` ReLU layers for both).
 
     Args:
@@ -58,7 +59,8 @@ def make_sac_modules(
 
     Returns:
         ``(actor, qvalue)``: a :class:`ProbabilisticActor` writing ``action`` (and ``loc``/``scale``), and a
-        :class:`ValueOperator` reading ``(obs_key, "action")`` and writing ``state_action_value``.
+        :class:`~torchrl_residual.training.modules.TensorModule` reading ``(obs_key, "action")`` and writing
+        ``state_action_value`` (TorchRL's ``ValueOperator`` keys).
 
     Examples:
         >>> from torchrl.data import Bounded
@@ -79,21 +81,22 @@ def make_sac_modules(
         actor_mlp, NormalParamExtractor(scale_mapping=f"biased_softplus_{cfg.init_scale}", scale_lb=SCALE_LB)
     )
     actor = ProbabilisticActor(
-        TensorDictModule(actor_net, in_keys=[obs_key], out_keys=["loc", "scale"]),
+        TensorModule(actor_net, in_keys=[obs_key], out_keys=["loc", "scale"]),
         in_keys=["loc", "scale"],
         spec=spec,
         distribution_class=TanhNormal,
         distribution_kwargs={"low": spec.space.low, "high": spec.space.high, "tanh_loc": False},
         return_log_prob=False,
     )
-    qvalue = ValueOperator(
+    qvalue = TensorModule(
         MLP(in_features=obs_dim + act_dim, out_features=1, num_cells=cfg.hidden, activation_class=nn.ReLU),
         in_keys=[obs_key, "action"],
+        out_keys=["state_action_value"],
     )
     return actor, qvalue
 
 
-def make_loss(cfg: SACConfig, actor: ProbabilisticActor, qvalue: ValueOperator) -> tuple[SACLoss, SoftUpdate]:
+def make_loss(cfg: SACConfig, actor: ProbabilisticActor, qvalue: TensorModule) -> tuple[SACLoss, SoftUpdate]:
     """SAC v2 loss with two Q networks and a learned entropy weight, and its Polyak target update.
 
     ``cfg.target_entropy`` ``"auto"`` is TorchRL's ``-A`` (``-6`` for the 6-D residual); ``cfg.gamma`` goes
