@@ -144,7 +144,8 @@ def test_the_error_is_the_interest_objects_to_its_goal_or_the_end_effectors():
 
 
 def test_targets_are_stored_per_finished_episode_across_collector_batches():
-    cfg = TargetConfig(keep_episodes=2, interest_offset="none")
+    fixed = {"lead": 5, "response": [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]}
+    cfg = TargetConfig(keep_episodes=2, interest_offset="none", **fixed)
     store = DirectionalTargets(cfg, MAX_DELTA, _pose([0, 0, 0]), _pose([0, 0, 0.1]))
 
     def batch(T, done_at):
@@ -256,14 +257,14 @@ def test_the_default_learner_is_sac_steered_by_the_directional_term(tmp_path, mo
     """The default (no agent= override) learns the toy's tracking error within a few episodes through
     SACLoss plus the directional term; with the term's sign flipped or its gain 100 times too small the
     same budget fails."""
-    from torchrl_residual.training import directional
+    from torchrl_residual.training import targets
 
-    plain = directional.directional_target
+    plain = targets.directional_target
 
     def scaled(error, *args, **kwargs):
         return plain(scale * error, *args, **kwargs)
 
-    monkeypatch.setattr(directional, "directional_target", scaled)
+    monkeypatch.setattr(targets, "directional_target", scaled)
     summary = train(_cfg(*TOY, "total_frames=300"), tmp_path)
     rows = _rows(tmp_path / "metrics.csv")
     assert summary["agent"] == "sac_directional" and float(rows[-1]["train/updates"]) > 0
@@ -335,7 +336,8 @@ def test_sac_directional_config_extends_the_papers_sac():
     cfg = validate_config(_cfg("agent=sac_directional"))
     assert cfg.agent.gamma == 0.99 and cfg.agent.tau == 0.005 and cfg.agent.hidden == [128, 128]
     assert cfg.agent.weight == 1000.0 and cfg.agent.lr == 1e-3 and cfg.agent.fixed_alpha
-    assert cfg.agent.target.lead == 5 and math.isclose(cfg.agent.target.gain, 1.0)
+    assert cfg.agent.target.lead == "estimate" and cfg.agent.target.response == "estimate"
+    assert math.isclose(cfg.agent.target.gain, 1.0)
     assert cfg.residual.obs_position_scale == [0.002, 0.002, 0.01]  # the lateral axes in 2 mm units
     with pytest.raises(ValueError, match=r"^agent\.weight:"):
         validate_config(_cfg("agent=sac_directional", "agent.weight=-1"))

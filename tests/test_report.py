@@ -134,7 +134,7 @@ def test_the_cover_shows_the_scene_and_each_learners_eval_under_the_variance_gat
 
 
 def test_an_ablation_plots_success_against_the_swept_value_with_the_gates_opening_step(tmp_path):
-    from torchrl_residual.report import write_ablation
+    from torchrl_residual.ablation import write_ablation
     from torchrl_residual.study import sweep_values
 
     key, values = sweep_values("adaptation.gate.start_step=2,5")
@@ -245,3 +245,34 @@ def test_a_study_through_a_hydra_launcher_skips_finished_runs_and_reports(tmp_pa
     assert summary["frames"] == 40 and summary["seed"] == 1 and summary["config"]["env"]["name"] == "toy"
     tables = write_report(out, tmp_path / "report")
     assert [r["strategy"] for r in tables["sac"]] == ["always"] and tables["sac"][0]["seeds"] == 2
+
+
+def _as_task(src: Path, dst: Path, task: str) -> None:
+    """A copy of a finished run whose config names ``task`` (the toy env has no task family)."""
+    shutil.copytree(src, dst)
+    summary = json.loads((dst / "summary.json").read_text())
+    summary["config"]["env"]["task"] = task
+    (dst / "summary.json").write_text(json.dumps(summary))
+
+
+def test_a_study_over_tasks_skips_finished_runs_and_reports_one_table_per_task(study, tmp_path, capsys):
+    out = tmp_path / "tasks"
+    for task in ("bar", "tight"):
+        for seed in (0, 1):
+            dst = run_dir(out, "sac", "always", seed, f"env.task={task}")
+            _as_task(run_dir(study, "sac", "always", seed), dst, task)
+    paths = study_main(["--out", str(out), "--agents", "sac", "--strategies", "always", "--seeds", "0", "1",
+                        "--frames", "100", "--tasks", "bar", "tight"])  # fmt: skip
+    expected = [run_dir(out, "sac", "always", s, f"env.task={t}") for t in ("bar", "tight") for s in (0, 1)]
+    assert paths == expected
+    assert not any((p / "study_run.log").exists() for p in paths)  # all finished: nothing ran
+    tables = write_report(out, tmp_path / "report")
+    assert sorted(tables) == ["bar/sac", "tight/sac"]
+    text = (tmp_path / "report" / "results.md").read_text()
+    assert "## Task `bar`" in text and "## Task `tight`" in text
+    assert (tmp_path / "report" / "fig7_sac_bar.png").exists()
+    for bad, message in ((["--tasks", "nope"], "unknown task(s) ['nope']"),
+                         (["--tasks", "bar", "--sweep", "seed=1,2"], "give one of them")):  # fmt: skip
+        with pytest.raises(SystemExit):
+            study_main(["--out", str(tmp_path / "other"), *bad])
+        assert message in capsys.readouterr().err

@@ -17,20 +17,18 @@ runs count too), grouped by learner (``agent``) and strategy (``adaptation``). I
   learner's eval success over frames under the variance gate);
 * with ``--ablation KEY`` (a study made with ``--sweep KEY=...``): ``ablation_<KEY>.png`` and ``.md``, the
   final eval and the last 20 training episodes' success against ``KEY``'s value, and the gate's opening step;
-* ``results.md``: one table per learner, mean +- std over seeds of the final and best eval success, the
-  training-episode success over the last 20 episodes, the success on new starts, steps to success, return
-  and seconds per run; then one row per run (:func:`seed_rows`). Episode curves are smoothed per seed with
-  a running mean over ``--window`` episodes (10) before averaging.
+* ``results.md``: one table per learner (one section per task, ``env.task``, where the runs span several),
+  mean +- std over seeds of the final and best eval success, the training-episode success over the last 20
+  episodes, the success on new starts, steps to success, return and seconds per run; then one row per run
+  (:func:`seed_rows`). Episode curves are smoothed per seed with a running mean over ``--window`` episodes
+  (10) before averaging.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import json
 import shutil
 import statistics
-from collections import defaultdict
 from pathlib import Path
 
 import matplotlib
@@ -40,8 +38,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from torchrl_residual.argtypes import at_least  # noqa: E402
+from torchrl_residual.runs import Run, cell, load_runs, mean_std, run_tasks  # noqa: E402
 
-__all__ = ["Run", "load_runs", "table_rows", "seed_rows", "write_report", "main"]
+__all__ = ["Run", "load_runs", "run_tasks", "table_rows", "seed_rows", "write_report", "main"]
 
 PANELS = (("return", "average reward per episode"), ("steps", "steps until success"),
           ("success", "success rate"))  # fmt: skip
@@ -49,66 +48,6 @@ PANELS = (("return", "average reward per episode"), ("steps", "steps until succe
 NOMINAL_KEYS = {"return": "eval/return", "steps": "eval/steps_to_success", "success": "eval/success_rate"}
 EVAL_PANELS = (("eval/return", "eval return"), ("eval/steps_to_success", "eval steps to success"),
                ("eval/success_rate", "eval success rate"))  # fmt: skip
-
-
-class Run:
-    """One run directory: its ``summary.json``, ``metrics.csv`` rows and ``episodes.csv`` rows."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        self.summary = json.loads((path / "summary.json").read_text())
-        metrics = path / "metrics.csv"
-        if not metrics.exists():
-            raise ValueError(f"report: {path} has a summary.json but no metrics.csv")
-        self.metrics = _read_csv(metrics)
-        episodes = path / "episodes.csv"
-        self.episodes = _read_csv(episodes) if episodes.exists() else []
-        self.agent, self.strategy = self.summary["agent"], self.summary["adaptation"]
-        self.budget = int(self.summary["config"]["total_frames"])
-
-
-def _read_csv(path: Path) -> list[dict[str, float]]:
-    with open(path) as f:
-        return [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
-
-
-def load_runs(study: Path, check_budgets: bool = True) -> dict[str, dict[str, list[Run]]]:
-    """``{learner: {strategy: [runs]}}`` of every run dir below ``study``; the nominal under every learner.
-
-    Raises:
-        ValueError: naming the path: no runs, a run without ``metrics.csv``, or runs with different budgets
-            under one learner and strategy.
-    """
-    study = Path(study)
-    if not study.is_dir():
-        raise ValueError(f"report: {study} is not a directory")
-    runs = [Run(p.parent) for p in sorted(study.rglob("summary.json"))]
-    if not runs:
-        raise ValueError(f"report: no run directories (with a summary.json) below {study}")
-    groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))
-    for run in runs:
-        groups[run.agent][run.strategy].append(run)
-    for agent, strategies in groups.items():
-        for strategy, members in strategies.items():
-            budgets = {r.budget for r in members}
-            if check_budgets and len(budgets) > 1 and strategy != "nominal":
-                shown = ", ".join(f"{r.path} ({r.budget})" for r in members)
-                raise ValueError(f"report: {agent} / {strategy} mixes budgets (total_frames): {shown}")
-    # the nominal learns nothing: one run per seed, whichever agent ran it
-    nominal_by_seed: dict[int, Run] = {}
-    for strategies in groups.values():
-        for run in strategies.pop("nominal", []):
-            nominal_by_seed.setdefault(run.summary["seed"], run)
-    nominal = [nominal_by_seed[s] for s in sorted(nominal_by_seed)]
-    learners = {a: dict(s) for a, s in groups.items() if s}
-    for strategies in learners.values():
-        if nominal:
-            strategies["nominal"] = nominal
-    return learners
-
-
-def _mean_std(values: list[float]) -> tuple[float, float]:
-    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
 
 
 def table_rows(strategies: dict[str, list[Run]]) -> list[dict]:
@@ -122,13 +61,13 @@ def table_rows(strategies: dict[str, list[Run]]) -> list[dict]:
         rows.append({
             "strategy": strategy,
             "seeds": len(runs),
-            "final": _mean_std([x["eval/success_rate"] for x in s]),
-            "best": _mean_std([x["best/success_rate"] for x in s]),
-            "train_last20": None if None in last20 else _mean_std(last20),
-            "new": None if None in new else _mean_std(new),
-            "steps": _mean_std([x["eval/steps_to_success"] for x in s]),
-            "return": _mean_std([x["eval/return"] for x in s]),
-            "seconds": _mean_std([x["wall_clock_s"] for x in s]),
+            "final": mean_std([x["eval/success_rate"] for x in s]),
+            "best": mean_std([x["best/success_rate"] for x in s]),
+            "train_last20": None if None in last20 else mean_std(last20),
+            "new": None if None in new else mean_std(new),
+            "steps": mean_std([x["eval/steps_to_success"] for x in s]),
+            "return": mean_std([x["eval/return"] for x in s]),
+            "seconds": mean_std([x["wall_clock_s"] for x in s]),
         })  # fmt: skip
     return rows
 
@@ -293,76 +232,13 @@ def _cover(learners: dict[str, dict[str, list[Run]]], path: Path, strategy: str 
     return path
 
 
-def config_value(run: Run, key: str):
-    """The value of the dotted ``key`` in a run's resolved config."""
-    node = run.summary["config"]
-    for part in key.split("."):
-        if not isinstance(node, dict) or part not in node:
-            raise ValueError(f"report: --ablation {key}: {run.path} has no such config key")
-        node = node[part]
-    return node
-
-
-def _ablation_row(value, members: list[Run]) -> dict:
-    last20 = [r.summary.get("train/success_last20") for r in members]
-    opens = [r.summary.get("eval/gate_open_step") for r in members]
-    return {
-        "value": value,
-        "seeds": len(members),
-        "final": _mean_std([r.summary["eval/success_rate"] for r in members]),
-        "train_last20": None if None in last20 else _mean_std(last20),
-        "gate_open_step": None if None in opens else statistics.median(opens),
-    }
-
-
-def write_ablation(study: Path, key: str, out: Path) -> dict[str, list[dict]]:
-    """The ablation over ``key``: per learner and strategy, one row per value (mean +- std over seeds)."""
-    study, out = Path(study), Path(out)
-    learners = load_runs(study, check_budgets=False)
-    out.mkdir(parents=True, exist_ok=True)
-    tables: dict[str, list[dict]] = {}
-    fig, ax = plt.subplots(figsize=(5.5, 3.6))
-    lines = [f"# Ablation over {key} ({study})", "", f"![ablation](ablation_{key}.png)", "",
-             f"| learner | strategy | {key} | seeds | final eval success | training success, last 20 | "
-             "gate opens at step |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+def _learner_sections(learners, out: Path, window: int, heading: str = "##", suffix: str = "") -> tuple:
+    """Per learner: the figures, the table and the per-seed rows; ``(lines, tables, best)``."""
+    lines, tables, best = [], {}, {}
     for agent, strategies in sorted(learners.items()):
-        for strategy, runs in sorted(strategies.items()):
-            by_value: dict = defaultdict(list)
-            for run in runs:
-                by_value[config_value(run, key)].append(run)
-            rows = tables[f"{agent}/{strategy}"] = [_ablation_row(v, m) for v, m in sorted(by_value.items())]
-            for r in rows:
-                lines.append(f"| {agent} | {strategy} | {r['value']} | {r['seeds']} | {_cell(r['final'])} | "
-                             f"{_cell(r['train_last20'])} | {r['gate_open_step']} |")  # fmt: skip
-            mean, std = np.array([r["final"] for r in rows]).T
-            ax.errorbar([float(r["value"]) for r in rows], mean, yerr=std, marker="o", capsize=3,
-                        label=f"{agent} {strategy}")  # fmt: skip
-    ax.set_xlabel(key)
-    ax.set_ylabel("final eval success")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / f"ablation_{key}.png", dpi=110)
-    plt.close(fig)
-    (out / f"ablation_{key}.md").write_text("\n".join(lines) + "\n")
-    return tables
-
-
-def _cell(value) -> str:
-    return "-" if value is None else f"{value[0]:.2f} +- {value[1]:.2f}"
-
-
-def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dict]]:
-    """Figures and ``results.md`` of the study dir ``study`` into ``out``; returns the tables' rows."""
-    study, out = Path(study), Path(out)
-    learners = load_runs(study)
-    out.mkdir(parents=True, exist_ok=True)
-    tables, best = {}, {}
-    lines = [f"# Results of {study}", ""]
-    if _cover(learners, out / "cover.png"):
-        lines += ["![the scene and the eval success under the variance gate](cover.png)", ""]
-    for agent, strategies in sorted(learners.items()):
-        _figure(strategies, out / f"fig7_{agent}.png", f"{agent}: training episodes", window, False)
-        _figure(strategies, out / f"eval_{agent}.png", f"{agent}: evaluation", window, True)
+        name = f"{agent}{suffix}"
+        _figure(strategies, out / f"fig7_{name}.png", f"{agent}: training episodes", window, False)
+        _figure(strategies, out / f"eval_{name}.png", f"{agent}: evaluation", window, True)
         rows = tables[agent] = table_rows(strategies)
         learned = [r for r in rows if r["strategy"] != "nominal"]
         lines_strip = []
@@ -374,17 +250,42 @@ def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dic
                 top: _first_video(strategies[top]),
             }
             if all(videos.values()):
-                _strip(videos, out / f"strip_{agent}.png")
-                lines_strip = [f"![{agent}: nominal and {top}](strip_{agent}.png)", ""]
-        lines += [f"## {agent}", "", f"![{agent}](fig7_{agent}.png)", "", f"![{agent}](eval_{agent}.png)", "",
-                  *lines_strip,
+                _strip(videos, out / f"strip_{name}.png")
+                lines_strip = [f"![{agent}: nominal and {top}](strip_{name}.png)", ""]
+        lines += [f"{heading} {agent}", "", f"![{agent}](fig7_{name}.png)", "",
+                  f"![{agent}](eval_{name}.png)", "", *lines_strip,
                   "| strategy | seeds | final eval success | best | training success, last 20 | new starts | "
                   "eval steps | eval return | s / run |", "|---" * 9 + "|"]  # fmt: skip
         for r in rows:
-            lines.append(f"| {r['strategy']} | {r['seeds']} | {_cell(r['final'])} | {_cell(r['best'])} | "
-                         f"{_cell(r['train_last20'])} | {_cell(r['new'])} | {_cell(r['steps'])} | "
-                         f"{_cell(r['return'])} | {_cell(r['seconds'])} |")  # fmt: skip
+            lines.append(f"| {r['strategy']} | {r['seeds']} | {cell(r['final'])} | {cell(r['best'])} | "
+                         f"{cell(r['train_last20'])} | {cell(r['new'])} | {cell(r['steps'])} | "
+                         f"{cell(r['return'])} | {cell(r['seconds'])} |")  # fmt: skip
         lines += ["", *_seed_lines(agent, {k: v for k, v in strategies.items() if k != "nominal"})]
+    return lines, tables, best
+
+
+def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dict]]:
+    """Figures and ``results.md`` of the study dir ``study`` into ``out``; returns the tables' rows (keyed
+    ``<task>/<learner>`` where the runs span several tasks, one section per task)."""
+    study, out = Path(study), Path(out)
+    learners = load_runs(study)
+    out.mkdir(parents=True, exist_ok=True)
+    lines = [f"# Results of {study}", ""]
+    if _cover(learners, out / "cover.png"):
+        lines += ["![the scene and the eval success under the variance gate](cover.png)", ""]
+    tasks = run_tasks(study)
+    if len(tasks) == 1:
+        section, tables, best = _learner_sections(learners, out, window)
+        lines += section
+    else:
+        tables, best = {}, {}
+        for task in tasks:
+            section, task_tables, task_best = _learner_sections(
+                load_runs(study, task=task), out, window, "###", f"_{task}"
+            )
+            lines += [f"## Task `{task}`", "", *section]
+            tables.update({f"{task}/{agent}": rows for agent, rows in task_tables.items()})
+            best.update({f"{name} ({task})": runs for name, runs in task_best.items()})
     if best:
         _figure(best, out / "fig7_best.png", "best strategy of each learner", window, False)
     drawn = sorted(study.rglob("promp.png"))
@@ -405,6 +306,8 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     try:
         if args.ablation is not None:
+            from torchrl_residual.ablation import write_ablation
+
             tables = write_ablation(args.study, args.ablation, args.out)
             print(f"{args.out / f'ablation_{args.ablation}.md'}: {', '.join(tables)}")
             return tables

@@ -5,12 +5,16 @@
     python -m torchrl_residual.study --out runs/eps --agents directional --strategies variance \
         --sweep adaptation.gate.eps=0.001,0.002,0.003,0.005          # an ablation: one key, several values
     python -m torchrl_residual.report runs/eps --ablation adaptation.gate.eps --out docs/results
+    python -m torchrl_residual.study --out runs/tasks --agents sac_directional --strategies variance \
+        --seeds 0 1 2 --tasks screw screw_mirrored bar tight   # the task family (envs.tasks.TASKS)
+    python -m torchrl_residual.report runs/tasks --out docs/results/tasks    # one table per task
 
-Runs go to ``<out>/<agent>/<strategy>/seed<s>`` (Hydra run dirs of ``train.py``), ``--jobs`` processes at
-a time (one per core, each on one thread). A run with a ``summary.json`` has finished and is not run again,
-so an interrupted study resumes where it stopped. ``<out>/study.json`` records the study's arguments. Extra
-arguments are Hydra overrides for every run (``eval.every_frames=1000``). The per-run budget is
-``--frames``; the nominal (``adaptation=nominal``) only evaluates. The runs of the first seed record the
+Runs go to ``<out>/<agent>/<strategy>/seed<s>`` (Hydra run dirs of ``train.py``), ``--jobs`` processes at a
+time (one per core, each on one thread). A run with a ``summary.json`` has finished and is not run again, so
+an interrupted study resumes where it stopped. ``--tasks`` runs every configuration on each task of the
+family, in ``<out>/<agent>/<strategy>/env.task=<task>/seed<s>``. ``<out>/study.json`` records the study's
+arguments. Extra arguments are Hydra overrides for every run (``eval.every_frames=1000``). The per-run budget
+is ``--frames``; the nominal (``adaptation=nominal``) only evaluates. The runs of the first seed record the
 final policy's video (the report's snapshot strips).
 """
 
@@ -124,6 +128,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--jobs", type=at_least(1), default=2, help="runs at a time (one per core)")
     parser.add_argument("--sweep", type=sweep_values, default=None, metavar="KEY=V1,V2",
                         help="an ablation: every run once per value of one config key")  # fmt: skip
+    parser.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
+                        help="run every configuration on each of these tasks (envs.tasks.TASKS)")  # fmt: skip
     parser.add_argument("--launcher", default=None, metavar="NAME",
                         help="hand the runs to a Hydra launcher (hydra/launcher=NAME: joblib, "
                              "submitit_local, submitit_slurm), a train.py multirun per learner and "
@@ -132,6 +138,15 @@ def main(argv: list[str] | None = None) -> list[Path]:
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
     record = {k: v for k, v in vars(args).items() if k != "out"}
+    if args.tasks is not None:
+        from torchrl_residual.envs.tasks import TASKS
+
+        unknown = sorted(set(args.tasks) - set(TASKS))
+        if unknown:
+            parser.error(f"--tasks: unknown task(s) {unknown}; known tasks: {sorted(TASKS)}")
+        if args.sweep is not None:
+            parser.error("--tasks and --sweep: give one of them (the runs' folders hold one setting)")
+        args.sweep = ("env.task", list(dict.fromkeys(args.tasks)))
     settings = [None] if args.sweep is None else [f"{args.sweep[0]}={v}" for v in args.sweep[1]]
     study_file = args.out / "study.json"
     if study_file.exists() and json.loads(study_file.read_text()).get("frames") != args.frames:

@@ -231,15 +231,17 @@ def make_env(
     config: UbongoEnvConfig | dict | None = None,
     seed: int | None = None,
     from_pixels: bool = False,
+    task: str | None = None,
     **overrides: Any,
 ) -> UbongoEnv:
     """The TorchRL Ubongo insertion env.
 
     Args:
-        config: an :class:`UbongoEnvConfig`, a plain dict for :meth:`UbongoEnvConfig.from_dict`, or ``None``
-            (the defaults).
+        config: an :class:`UbongoEnvConfig`, a plain dict for :meth:`UbongoEnvConfig.from_dict` (over the
+            task's config when ``task`` is given), or ``None`` (the defaults, or the task's).
         seed: seeds composer's random state (start poses); ``None`` leaves it self-seeded.
         from_pixels: add rendered frames under ``pixels``.
+        task: a name in :data:`~torchrl_residual.envs.tasks.TASKS` (its scene and start region), or ``None``.
         **overrides: config keys applied on top (e.g. ``gains="high"``, ``reward={"w_p": 10.0}``),
             plus ``render_kwargs`` and ``device`` for the env itself.
 
@@ -251,6 +253,12 @@ def make_env(
         torch.Size([3, 7])
     """
     env_kwargs = {k: overrides.pop(k) for k in ("render_kwargs", "device") if k in overrides}
+    if task is not None:
+        from torchrl_residual.envs.tasks import get_task
+
+        if isinstance(config, UbongoEnvConfig):
+            raise ValueError("task: give the task or a whole UbongoEnvConfig, not both")
+        config = get_task(task).config(**dict(config or {}))
     if config is None:
         config = UbongoEnvConfig()
     elif isinstance(config, dict):

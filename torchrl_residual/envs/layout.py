@@ -38,6 +38,7 @@ __all__ = [
     "SceneConfig",
     "cells_to_points",
     "geom_friction",
+    "mirrored",
     "polycube_boxes",
     "wall_boxes",
 ]
@@ -63,7 +64,33 @@ POLYCUBES: dict[str, tuple[Cell, ...]] = {
     "green_frame": tuple(
         (i, j, k) for k in _LEVELS for (i, j) in ((1, -1), (2, -1), (2, 0), (2, 1), (2, 2), (1, 2))
     ),
+    # a straight bar of 4 cubes with a handle on the second one (a pentacube): the longest footprint, so
+    # the smallest yaw tolerance, about 1 degree at 1.5 mm clearance
+    "bar": ((0, 0, 0), (1, 0, 0), (2, 0, 0), (3, 0, 0), (1, 0, 1)),
+    # walls around the bar's footprint {(0..3, 0)}, 2 cubes high: the row below and the left end, the row
+    # above and the right end
+    "bar_frame_blue": tuple(
+        (i, j, k) for k in _LEVELS for (i, j) in [(i, -1) for i in range(-1, 5)] + [(-1, 0)]
+    ),
+    "bar_frame_green": tuple(
+        (i, j, k) for k in _LEVELS for (i, j) in [(i, 1) for i in range(-1, 5)] + [(4, 0)]
+    ),
 }
+
+
+def mirrored(cells: Iterable[Cell]) -> tuple[Cell, ...]:
+    """The mirror image of a polycube in the x-z plane, ``(i, j, k) -> (i, -j, k)`` (the other chirality)."""
+    return tuple((i, -j, k) for i, j, k in cells)
+
+
+#: The screw and its pocket mirrored in the x-z plane: the left-handed screw, whose L footprint the
+#: right-handed one enters only turned by 90 degrees.
+POLYCUBES.update(
+    {
+        f"{name}_mirrored": mirrored(POLYCUBES[name])
+        for name in ("screw_right", "blue_frame", "green_frame")
+    }
+)
 
 
 @dataclasses.dataclass(frozen=True)

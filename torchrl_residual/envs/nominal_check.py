@@ -1,11 +1,12 @@
 """The nominal-only baseline of the paper (Sec. IV-B): follow the conditioned ProMP mean with the controller.
 
-``python -m torchrl_residual.envs.nominal_check --episodes 50 [--gains low|high] [--seed 0]`` fits the ProMP
-(Sec. III-B) on the default demonstrations' positions and the orientation mean (Sec. III-D) on their
-quaternions, conditions it on each episode's observed start position, maps the interest-object pose to the
-end-effector with the *assumed* grasp (``X_TE = X_TI X_IE``) and sends it as the env's action. It prints one
-JSON line: the success rate and the mean final position (mm) and orientation (deg) errors of the red shape's
-true pose. The paper's point: the low-gain nominal fails, a stiff controller following the same nominal
+``python -m torchrl_residual.envs.nominal_check --episodes 50 [--gains low|high] [--seed 0] [--task T]``
+fits the ProMP (Sec. III-B) on the task's demonstrations' positions and the orientation mean (Sec. III-D) on
+their quaternions, conditions it on each episode's observed start position, maps the interest-object pose to
+the end-effector with the *assumed* grasp (``X_TE = X_TI X_IE``) and sends it as the env's action. It prints
+one JSON line: the success rate and the mean final position (mm) and orientation (deg) errors of the red
+shape's true pose.
+The paper's point: the low-gain nominal fails, a stiff controller following the same nominal
 succeeds, so the geometry is solvable and the low-gain tracking is what fails.
 
 Phase: action ``t`` (``t = 0 .. max_steps - 1``, the ``step_count`` it is taken at) targets the nominal at
@@ -132,14 +133,22 @@ def run_nominal_check(
     nominal_steps: int = 80,
     demos: str | Path | None = None,
     num_basis: int = 10,
+    task: str | None = None,
     **overrides,
 ) -> dict:
-    """Run ``episodes`` nominal-only episodes and summarise them (one dict, the CLI's JSON line)."""
+    """Run ``episodes`` nominal-only episodes and summarise them (one dict, the CLI's JSON line).
+
+    ``task``: a name in :data:`~torchrl_residual.envs.tasks.TASKS` (its scene, start region and, when
+    ``demos`` is ``None``, its demonstrations); ``None``: the default env and the shipped default set."""
     from torchrl_residual.envs.env import make_env
 
     if episodes < 1:
         raise ValueError(f"episodes: must be a positive integer, got {episodes}")
-    env = make_env(seed=seed, gains=gains, **overrides)
+    if task is not None and demos is None:
+        from torchrl_residual.envs.tasks import task_demonstrations
+
+        demos = task_demonstrations(task)
+    env = make_env(seed=seed, gains=gains, task=task, **overrides)
     planner = NominalPlanner.from_demonstrations(
         demos,
         num_basis=num_basis,
@@ -153,6 +162,7 @@ def run_nominal_check(
     env.close()
     n = len(results)
     return {
+        "task": task,
         "episodes": n,
         "gains": gains,
         "seed": seed,
@@ -178,6 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--demos", default=None, help="demonstrations (.npz or directory of .csv); default shipped"
     )
     parser.add_argument("--num-basis", type=at_least(1), default=10)
+    parser.add_argument("--task", default=None, help="a task of envs.tasks.TASKS (default: the default env)")
     parser.add_argument(
         "--config",
         type=json_object,
@@ -185,10 +196,16 @@ def main(argv: list[str] | None = None) -> dict:
         help='JSON env-config overrides, e.g. \'{"scene": {"friction": 0.7}}\'',
     )
     args = parser.parse_args(argv)
+    if args.task is not None:
+        from torchrl_residual.envs.tasks import TASKS
+
+        if args.task not in TASKS:
+            parser.error(f"--task: unknown task {args.task!r}; known tasks: {sorted(TASKS)}")
     torch.set_num_threads(1)
     overrides = args.config
     summary = run_nominal_check(
-        args.episodes, args.gains, args.seed, args.nominal_steps, args.demos, args.num_basis, **overrides
+        args.episodes, args.gains, args.seed, args.nominal_steps, args.demos, args.num_basis, args.task,
+        **overrides,
     )
     if overrides:
         summary["config"] = overrides

@@ -1,11 +1,12 @@
 """Episode video and snapshot strip of the Ubongo insertion, like the paper's Fig. 4/5.
 
-``python -m torchrl_residual.envs.video --out episode.mp4 [--strip strip.png] [--policy nominal|zero]``
-renders one episode headless (``MUJOCO_GL=egl``): one frame per 10 Hz policy step (plus the start), written
-as an MP4 at 10 frames per second (real time) with imageio/ffmpeg, and optionally a strip of 5 frames evenly
-spaced over the episode. Policies: ``nominal`` follows the conditioned ProMP mean (the paper's nominal-only
-baseline, :mod:`torchrl_residual.envs.nominal_check`); ``zero`` commands the start pose throughout (no
-motion), which shows what the controller alone does with the unmodelled block mass.
+``python -m torchrl_residual.envs.video --out episode.mp4 [--strip strip.png] [--policy nominal|zero]
+[--task T]`` renders one episode of a task (default: the default env) headless (``MUJOCO_GL=egl``): one frame
+per 10 Hz policy step (plus the start), written as an MP4 at 10 frames per second (real time) with
+imageio/ffmpeg, and optionally a strip of 5 frames evenly spaced over the episode. Policies: ``nominal``
+follows the conditioned ProMP mean (the paper's nominal-only baseline,
+:mod:`torchrl_residual.envs.nominal_check`); ``zero`` commands the start pose throughout (no motion), which
+shows what the controller alone does with the unmodelled block mass.
 """
 
 from __future__ import annotations
@@ -95,14 +96,22 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--height", type=at_least(16), default=480)
     parser.add_argument("--width", type=at_least(16), default=640)
     parser.add_argument("--nominal-steps", type=at_least(2), default=80)
-    parser.add_argument("--demos", default=None, help="demonstrations for the nominal (default: shipped set)")
+    parser.add_argument("--demos", default=None, help="demonstrations for the nominal (default: the task's)")
+    parser.add_argument("--task", default=None, help="a task of envs.tasks.TASKS (default: the default env)")
     args = parser.parse_args(argv)
+    if args.task is not None:
+        from torchrl_residual.envs.tasks import TASKS, task_demonstrations
+
+        if args.task not in TASKS:
+            parser.error(f"--task: unknown task {args.task!r}; known tasks: {sorted(TASKS)}")
+        if args.demos is None:
+            args.demos = task_demonstrations(args.task)
     torch.set_num_threads(1)
     import imageio.v2 as imageio
 
     from torchrl_residual.envs.env import make_env
 
-    env = make_env(seed=args.seed, gains=args.gains)
+    env = make_env(seed=args.seed, gains=args.gains, task=args.task)
     frames, outcome = record_episode(
         env, args.policy, args.nominal_steps, args.height, args.width, demos=args.demos
     )
@@ -114,11 +123,12 @@ def main(argv: list[str] | None = None) -> dict:
         "frames": len(frames),
         "policy": args.policy,
         "gains": args.gains,
+        "task": args.task,
         **outcome,
     }
     if args.strip:
         result = "inserted" if outcome["success"] else "not inserted"
-        title = f"{args.policy} policy, {args.gains} gains: {result}"
+        title = f"{args.task + ': ' if args.task else ''}{args.policy} policy, {args.gains} gains: {result}"
         save_strip(frames, args.strip, title=title)
         summary["strip"] = str(args.strip)
     print(json.dumps(summary))

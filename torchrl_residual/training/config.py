@@ -160,7 +160,8 @@ class VideoConfig:
 
 @dataclass
 class EnvSelection:
-    """The base env: ``ubongo`` (the MuJoCo Panda; ``config`` goes to ``UbongoEnvConfig.from_dict``),
+    """The base env: ``ubongo`` (the MuJoCo Panda on the insertion task ``task``; ``config`` goes over the
+    task's config, :meth:`~torchrl_residual.envs.tasks.InsertionTask.config`),
     ``toy`` (the physics-free ``PoseLagEnv``; ``config`` is its keyword arguments), or ``custom``: your own
     TorchRL env, built by the ``make`` node (Hydra ``_target_``, called without arguments, then seeded), with
     the nominal built by the ``nominal`` node (a ``TensorDictModule`` writing ``nominal_key``), composed by
@@ -168,6 +169,7 @@ class EnvSelection:
     composition and the grasp belong to ``ubongo`` and ``toy``."""
 
     name: str = one_of("ubongo", ("ubongo", "toy", "custom"))
+    task: str = "screw"  # ubongo: a task of torchrl_residual.envs.tasks.TASKS (its scene, starts, demos)
     config: dict[str, Any] = field(default_factory=dict)  # keys missing here keep their defaults
     video: Optional[VideoConfig] = field(default_factory=VideoConfig)  # noqa: UP045 (OmegaConf)
     make: Optional[dict[str, Any]] = None  # noqa: UP045 (OmegaConf); custom: the base env factory (_target_)
@@ -179,6 +181,13 @@ class EnvSelection:
 
     def check(self) -> list[tuple[str, str]]:
         custom = ("make", "nominal")
+        if self.name == "ubongo":
+            from torchrl_residual.envs.tasks import TASKS
+
+            if self.task not in TASKS:
+                return [("task", f"unknown task {self.task!r}; known tasks: {sorted(TASKS)}")]
+        elif self.task != "screw":
+            return [("task", f"is for env=ubongo only, got env={self.name}")]
         if self.name != "custom":
             return [(k, "is for env=custom only") for k in custom if getattr(self, k) is not None]
         errors = []
@@ -240,22 +249,30 @@ class TargetConfig:
     mapped back through the gate's composition to a residual.
 
     ``response`` is the fraction of a set-point step that the pose shows ``lead`` steps later, per axis
-    (x, y, z, then rotations about x, y, z), measured by a step response of the low-gain env
-    (``docs/learners.md``): a dead time of about one step, then a first-order rise; the rotations are 3 to
-    10 times slower than the positions.
+    (x, y, z, then rotations about x, y, z). ``"estimate"`` (the default, for both) fits them to the
+    learner's own episodes after each one (:mod:`~torchrl_residual.training.response`); numbers fix them
+    (``docs/learners.md``: a step response of the low-gain env). Each gain is at most ``max_gain``.
     """
 
     reference: str = one_of("interest_goal", ("interest_goal", "ee_goal", "ee_nominal"))
-    lead: int = bounded(5, ge=0)  # d: policy steps between a set-point change and the error it answers
+    lead: Any = "estimate"  # d: steps between a set-point change and the error it answers, or "estimate"
     gain: float = bounded(1.0, gt=0.0)  # L: 1 is a full Newton step
-    response: list[float] = field(default_factory=lambda: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17])
+    response: Any = "estimate"  # 6 fractions (x, y, z, rot x, y, z) or "estimate"
+    max_gain: float = bounded(10.0, gt=0.0)  # the largest G per axis (an axis the set-point barely moves)
     keep_episodes: int = bounded(60, ge=1)  # the targets of the last N episodes are regressed on
     # from_reward: the interest object's unobserved offset (a grasp error) fit to the rewards | none
     interest_offset: str = one_of("from_reward", ("from_reward", "none"))
 
     def check(self) -> list[tuple[str, str]]:
-        if len(self.response) != 6 or not all(r > 0 for r in self.response):
-            return [("response", f"expected 6 numbers > 0, got {self.response}")]
+        r = self.response
+        if r != "estimate" and (
+            isinstance(r, str) or not hasattr(r, "__len__") or len(r) != 6
+            or not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in r)
+        ):  # fmt: skip
+            return [("response", f"expected 'estimate' or 6 numbers > 0, got {r!r}")]
+        d = self.lead
+        if d != "estimate" and (isinstance(d, bool) or not isinstance(d, int) or d < 0):
+            return [("lead", f"expected 'estimate' or an integer >= 0, got {d!r}")]
         if self.interest_offset == "from_reward" and self.reference != "interest_goal":
             return [("interest_offset", f"'from_reward' corrects the interest pose: needs reference="
                      f"interest_goal, got {self.reference!r}")]  # fmt: skip

@@ -60,9 +60,17 @@ def _demonstrations(cfg: TrainConfig) -> tuple[list[torch.Tensor], list[torch.Te
         from torchrl_residual.testing import synthetic_demos
 
         return synthetic_demos()
-    from torchrl_residual.demos import DEFAULT_DEMOS, load_demonstrations
+    from torchrl_residual.demos import load_demonstrations
 
-    path = DEFAULT_DEMOS if cfg.demos is None else cfg.demos
+    if cfg.demos is None:  # the task's shipped set, or its recording (made once, then cached)
+        from torchrl_residual.envs.tasks import task_demonstrations
+
+        try:
+            path = task_demonstrations(cfg.env.task, key="env.task")
+        except ValueError as err:
+            raise UsageError(str(err)) from None
+    else:
+        path = cfg.demos
     if not os.path.exists(path):
         raise UsageError(f"demos: no such file or directory {str(path)!r}")
     try:
@@ -108,7 +116,7 @@ def _base_env(cfg: TrainConfig, seed: int, from_pixels: bool):
     kwargs = {}
     if from_pixels and cfg.env.video is not None:
         kwargs["render_kwargs"] = {"height": cfg.env.video.height, "width": cfg.env.video.width}
-    return make_env(cfg.env.config, seed=seed, **kwargs)
+    return make_env(cfg.env.config, seed=seed, task=cfg.env.task, **kwargs)
 
 
 def _custom_env(cfg: TrainConfig, seed: int):

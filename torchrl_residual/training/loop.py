@@ -396,6 +396,9 @@ def train(
     extra.update(
         {k.removeprefix("train/"): v for k, v in last_train.items() if k in ("train/alpha", "train/updates")}
     )
+    # the learner's last estimates: the response per axis and the lead, the grasp offset
+    estimates = ("train/response_", "train/lead", "train/offset_")
+    extra.update({k: v for k, v in last_train.items() if k.startswith(estimates)})
     media = RunMedia(run_dir, logger)
     summary = _finish(cfg, run_dir, history, final, nominal, deterministic, eval_env, extra, media, seconds)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):

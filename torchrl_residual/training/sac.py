@@ -25,9 +25,9 @@ from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from .config import SACConfig, SACDirectionalConfig
-from .directional import DirectionalTargets
 from .modules import TensorModule
 from .replay import make_replay_buffer, prepare_for_replay
+from .targets import DirectionalTargets
 
 __all__ = ["make_sac_modules", "make_loss", "SACLearner", "SACDirectionalLearner"]
 
