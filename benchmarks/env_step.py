@@ -2,11 +2,11 @@
 
 Prints one JSON line: for each kinematics backend (MuJoCo's site pose and ``mj_jacSite``; the exported
 pytorch-kinematics chain) and control loop (``native``: the whole step in one C call,
-:mod:`torchrl_residual.envs.native`; ``python``: the per-tick NumPy law, as composer's ``before_substep``
-runs it) the median wall time of a policy step (law + MuJoCo step in dm_control's legacy order ``mj_step2`` +
-``mj_step1``), the median of 100 bare ``mj_step`` calls from the same states with their torques held, their
-ratio (the targets: at most 1.5 for the default backend and loop, at most 1.15 for the chain's native loop,
-and that within 1.1 of MuJoCo's native loop), the per-tick cost of the Python law
+:mod:`torchrl_residual.envs.robot.native`; ``python``: the per-tick NumPy law, as composer's
+``before_substep`` runs it) the median wall time of a policy step (law + MuJoCo step in dm_control's legacy
+order ``mj_step2`` + ``mj_step1``), the median of 100 bare ``mj_step`` calls from the same states with their
+torques held, their ratio (the targets: at most 1.5 for the default backend and loop, at most 1.15 for the
+chain's native loop, and that within 1.1 of MuJoCo's native loop), the per-tick cost of the Python law
 alone, the task's reward on NumPy and on torch, and, when the TorchRL env builds, the median of one full
 ``env.step`` per loop. Loops and bare steps are timed interleaved, rep by rep, from the same states (the
 machine is shared and noisy). The backends are timed in free space (the arm above the board) and with the
@@ -31,17 +31,17 @@ import torch  # noqa: E402
 from dm_control import mjcf  # noqa: E402
 
 from torchrl_residual import geometry as geo  # noqa: E402
-from torchrl_residual.envs import panda as P  # noqa: E402
-from torchrl_residual.envs.controller import (  # noqa: E402
+from torchrl_residual.envs.robot import panda as P  # noqa: E402
+from torchrl_residual.envs.robot.controller import (  # noqa: E402
     BACKENDS,
     DEFAULT_BACKEND,
     DEFAULT_LOOP,
     LOOPS,
     CartesianImpedanceController,
 )
-from torchrl_residual.envs.gains import ImpedanceGains  # noqa: E402
-from torchrl_residual.envs.kinematics import solve_ik  # noqa: E402
-from torchrl_residual.envs.scene import build_arena  # noqa: E402
+from torchrl_residual.envs.robot.gains import ImpedanceGains  # noqa: E402
+from torchrl_residual.envs.robot.kinematics import solve_ik  # noqa: E402
+from torchrl_residual.envs.scene.board import build_arena  # noqa: E402
 
 TICKS = 100
 
@@ -177,7 +177,7 @@ def bench_env(reps: int) -> dict:
 def bench_reward(reps: int) -> dict:
     """Median µs of the task's per-step reward, ``pose_reward`` on one ``[7]`` pose: NumPy (MuJoCo's
     quaternion difference, what the task runs) against torch (``geometry.quat_angle``)."""
-    from torchrl_residual.envs.task import pose_reward
+    from torchrl_residual.envs.scene.task import pose_reward
 
     pose = np.array([0.01, -0.02, 0.03, 0.995, 0.0998, 0.0, 0.0])
     goal = np.array([0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from torchrl_residual.envs.gains import GAIN_PRESETS, ImpedanceGains
+from torchrl_residual.envs.robot.gains import GAIN_PRESETS, ImpedanceGains
 
 
 def _main(module: str):
@@ -17,13 +17,16 @@ def _main(module: str):
 
 
 CASES = [
-    ("torchrl_residual.envs.nominal_check", ["--gains", "medium"], "invalid choice: 'medium'"),
-    ("torchrl_residual.envs.nominal_check", ["--config", "{bad json"], "--config: not valid JSON"),
-    ("torchrl_residual.envs.nominal_check", ["--config", "[1, 2]"], "expected a JSON object"),
-    ("torchrl_residual.envs.nominal_check", ["--episodes", "0"], "--episodes: expected >= 1, got 0"),
-    ("torchrl_residual.envs.nominal_check", ["--num-basis", "two"], "expected an integer, got 'two'"),
-    ("torchrl_residual.envs.video", ["--out", "x.mp4", "--height", "0"], "--height: expected >= 16"),
-    ("torchrl_residual.envs.video", ["--out", "x.mp4", "--gains", "soft"], "invalid choice: 'soft'"),
+    ("torchrl_residual.envs.tools.nominal_check", ["--gains", "medium"], "invalid choice: 'medium'"),
+    ("torchrl_residual.envs.tools.nominal_check", ["--config", "{bad json"], "--config: not valid JSON"),
+    ("torchrl_residual.envs.tools.nominal_check", ["--config", "[1, 2]"], "expected a JSON object"),
+    ("torchrl_residual.envs.tools.nominal_check", ["--episodes", "0"], "--episodes: expected >= 1, got 0"),
+    ("torchrl_residual.envs.tools.nominal_check", ["--num-basis", "two"], "expected an integer, got 'two'"),
+    ("torchrl_residual.envs.tools.video", ["--out", "x.mp4", "--height", "0"], "--height: expected >= 16"),
+    ("torchrl_residual.envs.tools.video", ["--out", "x.mp4", "--gains", "soft"], "invalid choice: 'soft'"),
+    ("torchrl_residual.envs.tools.nominal_check", ["--task", "nope"], "--task: unknown task 'nope'"),
+    ("torchrl_residual.envs.tools.video", ["--out", "x.mp4", "--task", "nope"], "--task: unknown task"),
+    ("torchrl_residual.demos.record", ["--out", "d.npz", "--task", "nope"], "--task: unknown task 'nope'"),
     ("torchrl_residual.diagnostics.scripted", ["--episodes", "0"], "--episodes: expected >= 1"),
     ("torchrl_residual.diagnostics.step_response", ["--lead", "-1"], "expected >= 0"),
     ("torchrl_residual.diagnostics.deviations", ["--starts", "0"], "--starts: expected >= 1, got 0"),

@@ -13,11 +13,11 @@ import torch
 from dm_control import mjcf
 
 from torchrl_residual import geometry
-from torchrl_residual.envs import panda as P
-from torchrl_residual.envs.controller import CartesianImpedanceController
-from torchrl_residual.envs.gains import ImpedanceGains, UnmodelledEffects
-from torchrl_residual.envs.impedance_law import impedance_torque
-from torchrl_residual.envs.scene import build_arena
+from torchrl_residual.envs.robot import panda as P
+from torchrl_residual.envs.robot.controller import CartesianImpedanceController
+from torchrl_residual.envs.robot.gains import ImpedanceGains, UnmodelledEffects
+from torchrl_residual.envs.robot.impedance_law import impedance_torque
+from torchrl_residual.envs.scene.board import build_arena
 
 
 @pytest.fixture(scope="module")

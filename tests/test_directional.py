@@ -344,7 +344,7 @@ def test_sac_directional_config_extends_the_papers_sac():
 
 
 def test_the_offset_fit_recovers_a_grasp_error_from_the_papers_reward():
-    from torchrl_residual.envs.task import pose_reward
+    from torchrl_residual.envs.scene.task import pose_reward
     from torchrl_residual.geometry import pose_compose
     from torchrl_residual.training.offset import fit_interest_offset, offset_pose
 

@@ -12,7 +12,7 @@ from torchrl.envs import ParallelEnv, SerialEnv
 from torchrl.envs.utils import check_env_specs
 
 from torchrl_residual.envs import UbongoEnv, UbongoEnvConfig, make_env
-from torchrl_residual.envs.gains import ImpedanceGains
+from torchrl_residual.envs.robot.gains import ImpedanceGains
 
 
 @pytest.fixture(scope="module")
@@ -158,7 +158,7 @@ if __name__ == "__main__":
 
 def test_nominal_planner_reaches_the_goal_through_the_grasp(env):
     from torchrl_residual import geometry as geo
-    from torchrl_residual.envs.nominal_check import NominalPlanner
+    from torchrl_residual.envs.tools.nominal_check import NominalPlanner
 
     planner = NominalPlanner.from_demonstrations(grasp=env.grasp_pose, max_steps=100, nominal_steps=80)
     z = planner.phases()
@@ -176,7 +176,7 @@ def test_nominal_planner_reaches_the_goal_through_the_grasp(env):
 
 
 def test_save_strip(tmp_path):
-    from torchrl_residual.envs.video import save_strip
+    from torchrl_residual.envs.tools.video import save_strip
 
     frames = np.random.default_rng(0).integers(0, 255, size=(11, 24, 32, 3), dtype=np.uint8)
     idx = save_strip(frames, tmp_path / "strip.png")

@@ -14,10 +14,10 @@ import torch
 from dm_control import mjcf
 
 from torchrl_residual import geometry as geo
-from torchrl_residual.envs import panda as P
-from torchrl_residual.envs.controller import CartesianImpedanceController, ImpedanceGains
-from torchrl_residual.envs.kinematics import solve_ik
-from torchrl_residual.envs.scene import SceneConfig, build_arena
+from torchrl_residual.envs.robot import panda as P
+from torchrl_residual.envs.robot.controller import CartesianImpedanceController, ImpedanceGains
+from torchrl_residual.envs.robot.kinematics import solve_ik
+from torchrl_residual.envs.scene.board import SceneConfig, build_arena
 
 WALL_TOP = 2 * SceneConfig().cube_size  # the pocket's walls are two cubes high (0.07 m)
 

@@ -12,13 +12,14 @@ import torch
 from dm_control import composer, mjcf
 
 from torchrl_residual import geometry as geo
-from torchrl_residual.envs import UbongoEnvConfig, UbongoInsertion, native
-from torchrl_residual.envs import panda as P
-from torchrl_residual.envs.controller import CartesianImpedanceController
+from torchrl_residual.envs import UbongoEnvConfig, UbongoInsertion
 from torchrl_residual.envs.environment import UbongoEnvironment
-from torchrl_residual.envs.gains import ImpedanceGains
-from torchrl_residual.envs.kinematics import solve_ik
-from torchrl_residual.envs.scene import build_arena
+from torchrl_residual.envs.robot import native
+from torchrl_residual.envs.robot import panda as P
+from torchrl_residual.envs.robot.controller import CartesianImpedanceController
+from torchrl_residual.envs.robot.gains import ImpedanceGains
+from torchrl_residual.envs.robot.kinematics import solve_ik
+from torchrl_residual.envs.scene.board import build_arena
 
 needs_native = pytest.mark.skipif(
     not native.native_available(), reason=f"no native loop: {native.build_error()}"

@@ -12,9 +12,9 @@ from dm_control import mjcf
 
 from torchrl_residual.demos import GOAL_POSE as _GOAL
 from torchrl_residual.demos import StartRegion
-from torchrl_residual.envs import kinematics, panda
 from torchrl_residual.envs.poses import pose_mul as _pose_mul
-from torchrl_residual.envs.scene import SceneConfig, build_arena
+from torchrl_residual.envs.robot import kinematics, panda
+from torchrl_residual.envs.scene.board import SceneConfig, build_arena
 
 GOAL_POSE = _GOAL.numpy()  # [7] the inserted pose of I in T
 

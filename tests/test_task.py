@@ -12,8 +12,8 @@ from dm_control import composer
 from torchrl_residual import geometry as geo
 from torchrl_residual.demos import StartRegion
 from torchrl_residual.envs import UbongoEnvConfig, UbongoInsertion, pose_reward
-from torchrl_residual.envs.gains import ImpedanceGains, UnmodelledEffects
-from torchrl_residual.envs.kinematics import solve_ik
+from torchrl_residual.envs.robot.gains import ImpedanceGains, UnmodelledEffects
+from torchrl_residual.envs.robot.kinematics import solve_ik
 
 
 def _env(seed=0, **overrides) -> composer.Environment:

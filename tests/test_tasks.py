@@ -12,9 +12,15 @@ from torchrl.envs.utils import check_env_specs
 from torchrl_residual.demos import load_demonstrations, record_demonstrations
 from torchrl_residual.demos.record import main as record_main
 from torchrl_residual.envs import UbongoEnvConfig, make_env
-from torchrl_residual.envs.layout import SceneConfig
-from torchrl_residual.envs.nominal_check import run_nominal_check
-from torchrl_residual.envs.tasks import DEFAULT_TASK, TASKS, InsertionTask, get_task, task_demonstrations
+from torchrl_residual.envs.scene.layout import SceneConfig
+from torchrl_residual.envs.scene.tasks import (
+    DEFAULT_TASK,
+    TASKS,
+    InsertionTask,
+    get_task,
+    task_demonstrations,
+)
+from torchrl_residual.envs.tools.nominal_check import run_nominal_check
 from torchrl_residual.training.config import EnvSelection
 
 NAMES = sorted(TASKS)

@@ -60,7 +60,7 @@ def test_a_full_disk_during_a_checkpoint_write_keeps_the_last_good_one(tmp_path,
 
 
 def test_a_physics_blow_up_ends_its_episode_is_counted_and_training_goes_on(tmp_path, monkeypatch):
-    from torchrl_residual.envs.task import UbongoInsertion
+    from torchrl_residual.envs.scene.task import UbongoInsertion
 
     after_step = UbongoInsertion.after_step
 

@@ -6,7 +6,7 @@
         --sweep adaptation.gate.eps=0.001,0.002,0.003,0.005          # an ablation: one key, several values
     python -m torchrl_residual.report runs/eps --ablation adaptation.gate.eps --out docs/results
     python -m torchrl_residual.study --out runs/tasks --agents sac_directional --strategies variance \
-        --seeds 0 1 2 --tasks screw screw_mirrored bar tight   # the task family (envs.tasks.TASKS)
+        --seeds 0 1 2 --tasks screw screw_mirrored bar tight   # the task family (envs.scene.tasks.TASKS)
     python -m torchrl_residual.report runs/tasks --out docs/results/tasks    # one table per task
 
 Runs go to ``<out>/<agent>/<strategy>/seed<s>`` (Hydra run dirs of ``train.py``), ``--jobs`` processes at a
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("--sweep", type=sweep_values, default=None, metavar="KEY=V1,V2",
                         help="an ablation: every run once per value of one config key")  # fmt: skip
     parser.add_argument("--tasks", nargs="+", default=None, metavar="TASK",
-                        help="run every configuration on each of these tasks (envs.tasks.TASKS)")  # fmt: skip
+                        help="run every configuration on each task (envs.scene.tasks.TASKS)")  # fmt: skip
     parser.add_argument("--launcher", default=None, metavar="NAME",
                         help="hand the runs to a Hydra launcher (hydra/launcher=NAME: joblib, "
                              "submitit_local, submitit_slurm), a train.py multirun per learner and "
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     args.out.mkdir(parents=True, exist_ok=True)
     record = {k: v for k, v in vars(args).items() if k != "out"}
     if args.tasks is not None:
-        from torchrl_residual.envs.tasks import TASKS
+        from torchrl_residual.envs.scene.tasks import TASKS
 
         unknown = sorted(set(args.tasks) - set(TASKS))
         if unknown:

@@ -48,7 +48,7 @@ def page(title: str, name: str) -> str:
     exported = set(getattr(root, "__all__", []))
     lines += [f".. automodule:: {name}", ""]  # the package's own docstring and its __all__
     if hasattr(root, "__path__"):
-        modules = [m.name for m in pkgutil.iter_modules(root.__path__, f"{name}.")]
+        modules = [m.name for m in pkgutil.walk_packages(root.__path__, f"{name}.")]
     else:
         modules = []
     modules += EXTRA_MODULES.get(name, [])

@@ -1,6 +1,6 @@
 """Check a Panda URDF's kinematic chain against the chain the impedance controller uses.
 
-The controller's chain is built by pytorch-kinematics from our MJCF (``envs.kinematics.build_chain``);
+The controller's chain is built by pytorch-kinematics from our MJCF (``envs.robot.kinematics.build_chain``);
 pytorch-kinematics reads URDFs as well. With the URDF of the Panda's description package (franka_description,
 ``panda_hand_tcp`` the TCP link), this compares the two TCP poses in the robot's base frame on random joint
 configurations within the joint limits:
@@ -8,9 +8,9 @@ configurations within the joint limits:
     python docs/examples/chain_from_urdf.py path/to/panda.urdf --end panda_hand_tcp
     python docs/examples/chain_from_urdf.py       # a URDF written from Franka's modified-DH table
 
-Without a file it writes the URDF from the DH table that the MJCF is tested against (``envs.panda``). Note
-that pytorch-kinematics builds a URDF chain in float32, so the poses agree to about 1e-7, not to the 1e-15 of
-the MJCF chain against MuJoCo.
+Without a file it writes the URDF from the DH table that the MJCF is tested against
+(``envs.robot.panda``). Note that pytorch-kinematics builds a URDF chain in float32, so the poses agree to
+about 1e-7, not to the 1e-15 of the MJCF chain against MuJoCo.
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ def dh_urdf() -> str:
     A modified-DH link ``RotX(alpha) TransX(a) RotZ(theta) TransZ(d)`` is a URDF joint whose origin is the
     translation ``(a, -d sin(alpha), d cos(alpha))`` and the roll ``alpha``, turning about its z axis.
     """
-    from torchrl_residual.envs import panda
+    from torchrl_residual.envs.robot import panda
 
     def joint(name, kind, parent, child, xyz, rpy, limits=None):
         xyz = " ".join(repr(float(v)) for v in xyz)
@@ -68,9 +68,9 @@ def compare(urdf: str, end_link: str = "panda_hand_tcp", samples: int = 200, see
     from dm_control import mjcf
 
     from torchrl_residual import geometry as geo
-    from torchrl_residual.envs import panda
-    from torchrl_residual.envs.kinematics import build_chain
-    from torchrl_residual.envs.scene import build_arena
+    from torchrl_residual.envs.robot import panda
+    from torchrl_residual.envs.robot.kinematics import build_chain
+    from torchrl_residual.envs.scene.board import build_arena
 
     arena, _, _ = build_arena()
     ours = build_chain(mjcf.Physics.from_mjcf_model(arena.mjcf_model))  # base body to the TCP site

@@ -2,7 +2,7 @@
 
 Usage:
 ``python -m torchrl_residual.demos.record --out demos.npz [--task screw] [--num-demos 5] [--seed 0]``
-``--task`` takes the start region of a task of :data:`torchrl_residual.envs.tasks.TASKS` (it needs the
+``--task`` takes the start region of a task of :data:`torchrl_residual.envs.scene.tasks.TASKS` (it needs the
 simulator install); without it the default region. Each shipped set ``torchrl_residual/demos/data/<task>.npz``
 (the default task's is ``default.npz``) is ``--task <task> --num-demos 5 --seed 0``.
 """
@@ -28,14 +28,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--seed", type=at_least(0), default=0, help="random seed (default 0)")
     parser.add_argument(
-        "--task", default=None, help="a task's start region (envs.tasks.TASKS); default: the default region"
+        "--task", default=None, help="a task's start region (envs.scene.tasks.TASKS); default: the default"
     )
     args = parser.parse_args(argv)
     if not args.out.lower().endswith(".npz"):
         parser.error(f"--out must end in .npz, got {args.out}")
     region = None
     if args.task is not None:
-        from torchrl_residual.envs.tasks import get_task
+        from torchrl_residual.envs.scene.tasks import get_task
 
         try:
             region = get_task(args.task, "--task").start_region

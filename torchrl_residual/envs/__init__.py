@@ -1,20 +1,17 @@
 """The simulated Panda block insertion (paper Sec. IV-A): composer task, TorchRL env and tools.
 
-``make_env(config=None, seed=None, from_pixels=False, **overrides)`` returns the TorchRL env
+``make_env(config=None, seed=None, from_pixels=False, task=None, **overrides)`` returns the TorchRL env
 (:class:`UbongoEnv`) of the dm_control composer task :class:`UbongoInsertion`, configured by
 :class:`UbongoEnvConfig`. Modules, from the model up:
 
-* :mod:`~torchrl_residual.envs.layout` (scene configuration, polycubes), :mod:`~torchrl_residual.envs.panda`
-  (the robot entity), :mod:`~torchrl_residual.envs.scene` (the board entity and the arena),
-  :mod:`~torchrl_residual.envs.kinematics` (DH kinematics, IK), :mod:`~torchrl_residual.envs.poses` (NumPy
-  pose helpers);
-* :mod:`~torchrl_residual.envs.gains` (gains, unmodelled effects),
-  :mod:`~torchrl_residual.envs.impedance_law` (the pure law), :mod:`~torchrl_residual.envs.arm` (the arm in a
-  compiled model), :mod:`~torchrl_residual.envs.controller` (the 1 kHz loop),
-  :mod:`~torchrl_residual.envs.native` (its C loop);
-* :mod:`~torchrl_residual.envs.config`, :mod:`~torchrl_residual.envs.task`,
-  :mod:`~torchrl_residual.envs.environment`, :mod:`~torchrl_residual.envs.env`;
-* the command-line tools :mod:`~torchrl_residual.envs.nominal_check` and :mod:`~torchrl_residual.envs.video`.
+* :mod:`~torchrl_residual.envs.robot`: the robot and its control (the Panda entity, its kinematics, the
+  gains and the unmodelled effects, the impedance law, the 1 kHz loop and its C version);
+* :mod:`~torchrl_residual.envs.scene`: the scene and its tasks (the polycubes, the board and the arena, the
+  composer task, the task family :data:`~torchrl_residual.envs.scene.tasks.TASKS`);
+* the TorchRL env: :mod:`~torchrl_residual.envs.config` (:class:`UbongoEnvConfig`),
+  :mod:`~torchrl_residual.envs.environment` (the composer environment), :mod:`~torchrl_residual.envs.env`
+  (:class:`UbongoEnv`, :func:`make_env`), :mod:`~torchrl_residual.envs.poses` (NumPy pose helpers);
+* :mod:`~torchrl_residual.envs.tools`: the command-line tools (the nominal check, the episode video).
 
 The names below are imported on first use, so that importing this package does not import dm_control: the
 command-line tools set ``MUJOCO_GL`` before dm_control reads it.
@@ -29,11 +26,13 @@ _EXPORTS = {
     "UbongoEnvConfig": "torchrl_residual.envs.config",
     "RewardWeights": "torchrl_residual.envs.config",
     "Workspace": "torchrl_residual.envs.config",
-    "UbongoInsertion": "torchrl_residual.envs.task",
-    "pose_reward": "torchrl_residual.envs.task",
-    "ImpedanceGains": "torchrl_residual.envs.gains",
-    "UnmodelledEffects": "torchrl_residual.envs.gains",
-    "impedance_torque": "torchrl_residual.envs.impedance_law",
+    "UbongoInsertion": "torchrl_residual.envs.scene.task",
+    "pose_reward": "torchrl_residual.envs.scene.task",
+    "ImpedanceGains": "torchrl_residual.envs.robot.gains",
+    "UnmodelledEffects": "torchrl_residual.envs.robot.gains",
+    "impedance_torque": "torchrl_residual.envs.robot.impedance_law",
+    "TASKS": "torchrl_residual.envs.scene.tasks",
+    "InsertionTask": "torchrl_residual.envs.scene.tasks",
 }
 
 __all__ = [*_EXPORTS, "headless_rendering"]

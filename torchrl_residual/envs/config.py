@@ -1,8 +1,8 @@
 """Configuration of the simulated Ubongo insertion task (paper Sec. IV-A), one validated frozen dataclass.
 
-:class:`UbongoEnvConfig` gathers everything the env needs: the scene (:class:`~torchrl_residual.envs.layout.
-SceneConfig`), the impedance gains and the unmodelled effects
-(:mod:`torchrl_residual.envs.gains`), the reward weights, the start region of the red shape
+:class:`UbongoEnvConfig` gathers everything the env needs: the scene
+(:class:`~torchrl_residual.envs.scene.layout. SceneConfig`), the impedance gains and the unmodelled effects
+(:mod:`torchrl_residual.envs.robot.gains`), the reward weights, the start region of the red shape
 (:class:`~torchrl_residual.demos.StartRegion`), the workspace box bounding the commanded end-effector position
 and the episode timing. ``UbongoEnvConfig.from_dict(d)`` builds it from a plain (Hydra) dict, nested by
 section; unknown keys and invalid values raise ``ValueError`` naming the key.
@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from torchrl_residual.demos import StartRegion
-from torchrl_residual.envs.controller import BACKENDS, LOOPS
-from torchrl_residual.envs.gains import ImpedanceGains, UnmodelledEffects
-from torchrl_residual.envs.layout import SceneConfig
+from torchrl_residual.envs.robot.controller import BACKENDS, LOOPS
+from torchrl_residual.envs.robot.gains import ImpedanceGains, UnmodelledEffects
+from torchrl_residual.envs.scene.layout import SceneConfig
 
 __all__ = [
     "WORKSPACE_LOW",

@@ -2,9 +2,9 @@
 
 :class:`UbongoEnv` is an :class:`~torchrl.envs.EnvBase` around a ``dm_control.composer.Environment``
 (:class:`~torchrl_residual.envs.environment.UbongoEnvironment`: the 100 controller ticks of a step in one
-native call) running :class:`~torchrl_residual.envs.task.UbongoInsertion`. It casts dm_control's float64 to
-float32 for the agent (actions back to float64 for the physics), maps the episode end to TorchRL's flags
-(success -> ``terminated``; the step limit or a physics blow-up -> ``truncated``, the latter with
+native call) running :class:`~torchrl_residual.envs.scene.task.UbongoInsertion`. It casts dm_control's
+float64 to float32 for the agent (actions back to float64 for the physics), maps the episode end to TorchRL's
+flags (success -> ``terminated``; the step limit or a physics blow-up -> ``truncated``, the latter with
 ``unstable=True``) and seeds composer's random state. Keys (docs/design.md): ``ee_pose``, ``interest_pose``
 ``[*B, 7]`` float32, ``step_count`` ``[*B, 1]`` int64, ``success``, ``unstable`` ``[*B, 1]`` bool,
 ``action`` ``[*B, 7]`` float32, ``reward`` and ``done``/``terminated``/``truncated`` ``[*B, 1]``; with
@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 from torchrl_residual.demos import GOAL_POSE, StartRegion
 from torchrl_residual.envs.config import UbongoEnvConfig
 from torchrl_residual.envs.environment import UbongoEnvironment
-from torchrl_residual.envs.task import UbongoInsertion, episode_seed, pose_reward
+from torchrl_residual.envs.scene.task import UbongoInsertion, episode_seed, pose_reward
 
 __all__ = ["UbongoEnv", "make_env", "DEFAULT_RENDER_KWARGS"]
 
@@ -130,8 +130,9 @@ class UbongoEnv(EnvBase):
 
     def interest_reward(self, interest_pose: torch.Tensor) -> torch.Tensor:
         """The reward ``[*B]`` of true interest poses ``[*B, 7]`` in T: the task's
-        :func:`~torchrl_residual.envs.task.pose_reward` with this env's weights, for learners that estimate
-        what the observations do not show (:func:`~torchrl_residual.training.offset.fit_interest_offset`)."""
+        :func:`~torchrl_residual.envs.scene.task.pose_reward` with this env's weights, for learners that
+        estimate what the observations do not show
+        (:func:`~torchrl_residual.training.offset.fit_interest_offset`)."""
         goal = GOAL_POSE.to(dtype=interest_pose.dtype, device=interest_pose.device)
         return pose_reward(interest_pose, goal, self.config.reward.w_p, self.config.reward.w_q)
 
@@ -241,7 +242,8 @@ def make_env(
             task's config when ``task`` is given), or ``None`` (the defaults, or the task's).
         seed: seeds composer's random state (start poses); ``None`` leaves it self-seeded.
         from_pixels: add rendered frames under ``pixels``.
-        task: a name in :data:`~torchrl_residual.envs.tasks.TASKS` (its scene and start region), or ``None``.
+        task: a name in :data:`~torchrl_residual.envs.scene.tasks.TASKS` (its scene and start region),
+            or ``None``.
         **overrides: config keys applied on top (e.g. ``gains="high"``, ``reward={"w_p": 10.0}``),
             plus ``render_kwargs`` and ``device`` for the env itself.
 
@@ -254,7 +256,7 @@ def make_env(
     """
     env_kwargs = {k: overrides.pop(k) for k in ("render_kwargs", "device") if k in overrides}
     if task is not None:
-        from torchrl_residual.envs.tasks import get_task
+        from torchrl_residual.envs.scene.tasks import get_task
 
         if isinstance(config, UbongoEnvConfig):
             raise ValueError("task: give the task or a whole UbongoEnvConfig, not both")

@@ -1,6 +1,6 @@
 """The composer environment of the Ubongo insertion: composer's step with the control step in one call.
 
-:class:`UbongoEnvironment` runs :class:`~torchrl_residual.envs.task.UbongoInsertion` like a plain
+:class:`UbongoEnvironment` runs :class:`~torchrl_residual.envs.scene.task.UbongoInsertion` like a plain
 ``composer.Environment`` but hands the 100 controller ticks of a policy step to the native loop at once.
 """
 
@@ -12,7 +12,7 @@ from absl import logging
 from dm_control import composer
 from dm_control.rl import control
 
-from torchrl_residual.envs.task import UbongoInsertion
+from torchrl_residual.envs.scene.task import UbongoInsertion
 
 __all__ = ["UbongoEnvironment"]
 
@@ -40,7 +40,7 @@ class UbongoEnvironment(composer.Environment):
     Examples:
         >>> from torchrl_residual.envs import UbongoEnvConfig
         >>> from torchrl_residual.envs.environment import UbongoEnvironment
-        >>> from torchrl_residual.envs.task import UbongoInsertion
+        >>> from torchrl_residual.envs.scene.task import UbongoInsertion
         >>> task = UbongoInsertion(UbongoEnvConfig(max_steps=2))
         >>> env = UbongoEnvironment(task, time_limit=float("inf"), strip_singleton_obs_buffer_dim=True)
         >>> timestep = env.reset()

@@ -161,7 +161,7 @@ class VideoConfig:
 @dataclass
 class EnvSelection:
     """The base env: ``ubongo`` (the MuJoCo Panda on the insertion task ``task``; ``config`` goes over the
-    task's config, :meth:`~torchrl_residual.envs.tasks.InsertionTask.config`),
+    task's config, :meth:`~torchrl_residual.envs.scene.tasks.InsertionTask.config`),
     ``toy`` (the physics-free ``PoseLagEnv``; ``config`` is its keyword arguments), or ``custom``: your own
     TorchRL env, built by the ``make`` node (Hydra ``_target_``, called without arguments, then seeded), with
     the nominal built by the ``nominal`` node (a ``TensorDictModule`` writing ``nominal_key``), composed by
@@ -169,7 +169,7 @@ class EnvSelection:
     composition and the grasp belong to ``ubongo`` and ``toy``."""
 
     name: str = one_of("ubongo", ("ubongo", "toy", "custom"))
-    task: str = "screw"  # ubongo: a task of torchrl_residual.envs.tasks.TASKS (its scene, starts, demos)
+    task: str = "screw"  # ubongo: a task of envs.scene.tasks.TASKS (its scene, starts, demos)
     config: dict[str, Any] = field(default_factory=dict)  # keys missing here keep their defaults
     video: Optional[VideoConfig] = field(default_factory=VideoConfig)  # noqa: UP045 (OmegaConf)
     make: Optional[dict[str, Any]] = None  # noqa: UP045 (OmegaConf); custom: the base env factory (_target_)
@@ -182,7 +182,7 @@ class EnvSelection:
     def check(self) -> list[tuple[str, str]]:
         custom = ("make", "nominal")
         if self.name == "ubongo":
-            from torchrl_residual.envs.tasks import TASKS
+            from torchrl_residual.envs.scene.tasks import TASKS
 
             if self.task not in TASKS:
                 return [("task", f"unknown task {self.task!r}; known tasks: {sorted(TASKS)}")]

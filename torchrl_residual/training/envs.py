@@ -63,7 +63,7 @@ def _demonstrations(cfg: TrainConfig) -> tuple[list[torch.Tensor], list[torch.Te
     from torchrl_residual.demos import load_demonstrations
 
     if cfg.demos is None:  # the task's shipped set, or its recording (made once, then cached)
-        from torchrl_residual.envs.tasks import task_demonstrations
+        from torchrl_residual.envs.scene.tasks import task_demonstrations
 
         try:
             path = task_demonstrations(cfg.env.task, key="env.task")

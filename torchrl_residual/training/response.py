@@ -13,8 +13,11 @@ on its set-point, :math:`s_{-1} = c_0`):
 
 so :math:`r_i(d)` is the step response ``d`` steps after a set-point step, what
 ``python -m torchrl_residual.diagnostics.step_response`` measures by two rollouts from one start. The rows
-of the fit are the gated steps (``beta > 0``: where the residual reaches the env, the steps the targets are
-for); the regressors reach back over the whole episode. Positions are in the env's frame, rotations are
+of the fit are the first ``K`` gated steps of each episode (``beta > 0``: where the residual reaches the env
+and its corrections begin, in free motion); later steps carry the contact with the target, where the pose
+cannot follow the set-point and a linear response does not hold (with every gated step the fit reads 10-30 %
+less than the step response of free motion on the default task). The regressors reach back over the whole
+episode. Positions are in the env's frame, rotations are
 rotation vectors relative to the episode's first orientation. The lead is the first ``d`` at which the
 position axes' mean response reaches half its value at the horizon ``K``: past the dead time, before
 the rise settles.
@@ -33,7 +36,7 @@ __all__ = ["HORIZON", "MIN_ROWS", "estimate_response", "pose_path", "response_le
 
 #: ``K``: steps of the impulse response fitted (2 s at the paper's 10 Hz).
 HORIZON = 20
-#: Fewest gated steps a fit needs: five per coefficient.
+#: Fewest rows a fit needs: five per coefficient (the first ``K`` gated steps of five episodes).
 MIN_ROWS = 5 * HORIZON
 
 
@@ -46,7 +49,8 @@ def pose_path(pose: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
 
 
 def _episode_rows(episode: TensorDictBase, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The regressors ``[N, K, 6]`` and the pose changes ``[N, 6]`` of one episode's gated steps."""
+    """The regressors ``[N, K, 6]`` and the pose changes ``[N, 6]`` of one episode's first ``K`` gated
+    steps."""
     c_pose = torch.cat([episode["ee_pose"], episode["next", "ee_pose"][-1:]])  # [T + 1, 7]
     reference = c_pose[0, 3:]
     c = pose_path(c_pose, reference)  # [T + 1, 6]
@@ -54,7 +58,7 @@ def _episode_rows(episode: TensorDictBase, horizon: int) -> tuple[torch.Tensor, 
     ds = s - torch.cat([c[:1], s[:-1]])  # [T, 6]: s_t - s_{t-1}, s_{-1} = c_0
     padded = torch.cat([ds.new_zeros(horizon - 1, 6), ds])  # [T + K - 1, 6]
     history = padded.unfold(0, horizon, 1).flip(-1).transpose(1, 2)  # [T, K, 6]: ds_t, ds_{t-1}, ...
-    gated = episode["beta"].reshape(-1) > 1e-3  # [T]
+    gated = (episode["beta"].reshape(-1) > 1e-3).nonzero().reshape(-1)[:horizon]  # [N <= K] step indices
     return history[gated], (c[1:] - c[:-1])[gated]
 
 

@@ -1,7 +1,7 @@
 /* Native 1 kHz loop of the paper's Cartesian impedance controller (Sec. III-A) on MuJoCo.
  *
  * The same law, in the same order of operations, as
- * torchrl_residual.envs.controller.CartesianImpedanceController (the Python per-tick path):
+ * torchrl_residual.envs.robot.controller.CartesianImpedanceController (the Python per-tick path):
  *
  *   filter:  p_d <- (1 - a) p_d + a p_t,  q_d <- q_d exp(a log(q_d^-1 q_t))     (mju_subQuat/quatIntegrate)
  *   errors:  e = [p_d - p; R (q_d (-) q)],  e_ns = q_ns - q                       (world frame)
@@ -22,7 +22,7 @@
  * stop at the first tick that raises a new MuJoCo warning (what dm_control's check_invalid_state reports as a
  * PhysicsError), and zero torques from the first non-finite torque on (the task's blow-up handling).
  *
- * Compiled at first use by torchrl_residual.envs.native against the mujoco wheel's headers and library.
+ * Compiled at first use by torchrl_residual.envs.robot.native against the mujoco wheel's headers and library.
  */
 
 #include <math.h>
@@ -30,7 +30,7 @@
 
 #include <mujoco/mujoco.h>
 
-/* Keep in sync with torchrl_residual.envs.native._Controller (ctypes.Structure, same field order). */
+/* Keep in sync with torchrl_residual.envs.robot.native._Controller (ctypes.Structure, same field order). */
 typedef struct {
   int n;               /* arm joints (= actuators) */
   int site;            /* TCP site id */

@@ -1,12 +1,12 @@
 """The layout of the Ubongo-3D-like insertion scene (paper Sec. IV): :class:`SceneConfig` and the polycubes.
 
 The red shape (the paper's *interest object* I) is a non-symmetric 3-D polycube of ``cube_size`` cubes held
-rigidly by the Franka Hand (:mod:`torchrl_residual.envs.panda`). The blue and green shapes (the *target
+rigidly by the Franka Hand (:mod:`torchrl_residual.envs.robot.panda`). The blue and green shapes (the *target
 object*, T is fixed to the blue one) are 2-cube-high polycubes glued to a black base plate
-(:class:`~torchrl_residual.envs.scene.UbongoBoard`). Together they form a pocket in which the red shape fits
-with ``clearance`` per side: once inserted, the red shape rests on the plate and is boxed in laterally on all
-sides, so rotations about every axis matter (Sec. I: "not invariant to rotations around all axes", tolerance
-about 3 mm).
+(:class:`~torchrl_residual.envs.scene.board.UbongoBoard`). Together they form a pocket in which the red shape
+fits with ``clearance`` per side: once inserted, the red shape rests on the plate and is boxed in laterally
+on all sides, so rotations about every axis matter (Sec. I: "not invariant to rotations around all axes",
+tolerance about 3 mm).
 
 Grid convention. Polycube cells are integer triples ``(i, j, k)``. A red-shape cell is given in the interest
 frame I: cell ``(i, j, k)`` is the cube centred at ``(i s, j s, (k + 1/2) s)``, so the reference cube ``(0, 0,
@@ -19,8 +19,8 @@ blue or green face that looks at a footprint column is pulled back by ``clearanc
 the red shape keeps its exact cube size. Every shape is a union of box geoms (cells merged into maximal
 boxes), which is what MuJoCo collides exactly (meshes would be convex-hulled).
 
-This module holds no MuJoCo model; :mod:`torchrl_residual.envs.panda` and :mod:`torchrl_residual.envs.scene`
-build the entities from it.
+This module holds no MuJoCo model; :mod:`torchrl_residual.envs.robot.panda` and
+:mod:`torchrl_residual.envs.scene.board` build the entities from it.
 """
 
 from __future__ import annotations

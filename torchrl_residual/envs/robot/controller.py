@@ -1,6 +1,6 @@
 """The paper's Cartesian impedance controller (Sec. III-A) running at 1 kHz on a MuJoCo Panda.
 
-:class:`CartesianImpedanceController` evaluates the law of :func:`~torchrl_residual.envs.impedance_law.
+:class:`CartesianImpedanceController` evaluates the law of :func:`~torchrl_residual.envs.robot.impedance_law.
 impedance_torque` every 1 ms tick on a MuJoCo ``MjModel``/``MjData``, in NumPy on preallocated buffers, and
 filters the 10 Hz set-point every tick as franka_ros does: ``p_d <- a p_target + (1 - a) p_d`` and
 ``q_d <- slerp(q_d, q_target, a)`` with ``a = filter_alpha``. The torque is rate-limited
@@ -10,16 +10,15 @@ Kinematics backends (:data:`BACKENDS`), where the TCP pose and the geometric Jac
 pytorch-kinematics chain built from the MJCF (``"pytorch_kinematics"``, the default), or MuJoCo's site pose
 and ``mj_jacSite`` (``"mujoco"``, the reference). The Python loop evaluates the chain with
 pytorch-kinematics' own tensor code (the readable specification), the native loop from its fixed transforms
-and joint axes, exported once (:func:`~torchrl_residual.envs.kinematics.export_chain`). Both backends give
-the same torques (1e-9).
-Control loops (:data:`LOOPS`): ``"native"`` runs the whole control step (filter, law, ``ctrl``, physics step)
-in one C call (:mod:`torchrl_residual.envs.native`, built at first use; the Python loop if it cannot be
-built), ``"python"`` the per-tick NumPy law. ``benchmarks/env_step.py`` times them;
-``tests/test_native_loop.py`` checks the native loop against the Python one and both against
-:func:`~torchrl_residual.envs.impedance_law.impedance_torque`.
+and joint axes, exported once (:func:`~torchrl_residual.envs.robot.kinematics.export_chain`). Both backends
+give the same torques (1e-9).
 
-:class:`~torchrl_residual.envs.gains.ImpedanceGains`, :class:`~torchrl_residual.envs.gains.UnmodelledEffects`
-and :func:`~torchrl_residual.envs.impedance_law.impedance_torque` are re-exported here.
+Control loops (:data:`LOOPS`): ``"native"`` runs the whole control step (filter, law, ``ctrl``, physics step)
+in one C call (:mod:`torchrl_residual.envs.robot.native`, built at first use; the Python loop if it cannot be
+built), ``"python"`` the per-tick NumPy law. ``benchmarks/env_step.py`` times them;
+``tests/test_native_loop.py`` checks the native loop against the Python one and both against the law
+(:func:`~torchrl_residual.envs.robot.impedance_law.impedance_torque`, re-exported here with
+:class:`~torchrl_residual.envs.robot.gains.ImpedanceGains` and its ``UnmodelledEffects``).
 """
 
 from __future__ import annotations
@@ -30,10 +29,10 @@ import mujoco
 import numpy as np
 import torch
 
-from torchrl_residual.envs import arm, panda
-from torchrl_residual.envs.gains import ImpedanceGains, UnmodelledEffects
-from torchrl_residual.envs.impedance_law import impedance_torque
 from torchrl_residual.envs.poses import check_pose
+from torchrl_residual.envs.robot import arm, panda
+from torchrl_residual.envs.robot.gains import ImpedanceGains, UnmodelledEffects
+from torchrl_residual.envs.robot.impedance_law import impedance_torque
 
 __all__ = [
     "CartesianImpedanceController",
@@ -82,7 +81,8 @@ class CartesianImpedanceController:
             body (the payload held by the hand); ``None``: none.
         torque_limits: ``[n]`` in N·m; default the actuators' ``ctrlrange``.
         chain: a ``pytorch_kinematics.SerialChain`` (float64, root = robot base, end = ``site``) for the
-            pytorch-kinematics backend; default ``torchrl_residual.envs.kinematics.build_chain(model, site)``.
+            pytorch-kinematics backend; default ``torchrl_residual.envs.robot.kinematics.build_chain(model,
+            site)``.
         loop: ``"native"`` (default) or ``"python"``, the implementation :meth:`run` uses; ``loop`` (the
             attribute) is the one in use: ``"python"`` when the native loop cannot be built (one warning).
 
@@ -92,9 +92,9 @@ class CartesianImpedanceController:
 
     Examples:
         >>> from dm_control import mjcf
-        >>> from torchrl_residual.envs import panda
-        >>> from torchrl_residual.envs.controller import CartesianImpedanceController
-        >>> from torchrl_residual.envs.scene import build_arena
+        >>> from torchrl_residual.envs.robot import panda
+        >>> from torchrl_residual.envs.robot.controller import CartesianImpedanceController
+        >>> from torchrl_residual.envs.scene.board import build_arena
         >>> arena, _, _ = build_arena()
         >>> physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
         >>> physics.data.qpos[:7] = panda.HOME_QPOS
@@ -198,7 +198,7 @@ class CartesianImpedanceController:
         self._rk4 = model.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
         self._native = None
         if loop == "native":
-            from torchrl_residual.envs import native
+            from torchrl_residual.envs.robot import native
 
             lib = native.load_library()
             if lib is not None:
@@ -215,7 +215,7 @@ class CartesianImpedanceController:
 
     # ---------------------------------------------------------------- Jacobians
     def _setup_chain(self, chain, site: str):
-        from torchrl_residual.envs.kinematics import build_chain, export_chain
+        from torchrl_residual.envs.robot.kinematics import build_chain, export_chain
 
         if chain is None:
             chain = build_chain(self.model, end_site=site)

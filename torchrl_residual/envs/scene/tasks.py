@@ -1,11 +1,12 @@
 """The family of insertion tasks: named variants of the scene, each with its own start region and goal frame.
 
 Every task is one red shape, the pocket of its blue and green walls and the clearance (all from the layout
-registry, :data:`~torchrl_residual.envs.layout.POLYCUBES`), the board's place on the floor (the goal frame T)
-and the start region of the red shape in T. A task is a factory of :class:`UbongoEnvConfig`, as dm_control's
-``manipulation`` builds its variants: ``TASKS[name].config(**overrides)``, or ``make_env(task=name)``. Each
-task is calibrated like the paper's (Sec. IV-B): the ProMP nominal of its demonstrations fails at the low
-gains and succeeds with stiff ones (``python -m torchrl_residual.envs.nominal_check --task <name>``).
+registry, :data:`~torchrl_residual.envs.scene.layout.POLYCUBES`), the board's place on the floor (the goal
+frame T) and the start region of the red shape in T. A task is a factory of :class:`UbongoEnvConfig`, as
+dm_control's ``manipulation`` builds its variants: ``TASKS[name].config(**overrides)``, or
+``make_env(task=name)``. Each task is calibrated like the paper's (Sec. IV-B): the ProMP nominal of its
+demonstrations fails at the low gains and succeeds with stiff ones (``python -m
+torchrl_residual.envs.tools.nominal_check --task <name>``).
 
 * ``screw`` (the default): the right-handed screw tetracube in an L pocket, 1.5 mm per side (the paper's);
 * ``screw_mirrored``: its mirror image in the mirrored pocket (the other chirality), another board place;
@@ -23,8 +24,8 @@ from typing import Any
 
 from torchrl_residual.demos import DEFAULT_DEMOS, StartRegion
 from torchrl_residual.envs.config import UbongoEnvConfig
-from torchrl_residual.envs.gains import UnmodelledEffects
-from torchrl_residual.envs.layout import SceneConfig
+from torchrl_residual.envs.robot.gains import UnmodelledEffects
+from torchrl_residual.envs.scene.layout import SceneConfig
 
 __all__ = ["DEFAULT_TASK", "InsertionTask", "TASKS", "demos_cache_dir", "get_task", "task_demonstrations"]
 
@@ -42,7 +43,7 @@ class InsertionTask:
     Args:
         name: the registry key (``env.task``).
         description: one line for the docs and the report.
-        scene: the :class:`SceneConfig` (shapes from :data:`~torchrl_residual.envs.layout.POLYCUBES`,
+        scene: the :class:`SceneConfig` (shapes from :data:`~torchrl_residual.envs.scene.layout.POLYCUBES`,
             ``clearance``, ``board_position``: where T lies on the floor).
         start_region: where the red shape starts, in T (the env's resets and the demonstrator's starts).
         effects: the unmodelled effects (:class:`UnmodelledEffects`; the grasp error is the task's own).
@@ -50,7 +51,7 @@ class InsertionTask:
             recorded on first use into :func:`demos_cache_dir` (:func:`task_demonstrations`).
 
     Examples:
-        >>> from torchrl_residual.envs.tasks import TASKS
+        >>> from torchrl_residual.envs.scene.tasks import TASKS
         >>> cfg = TASKS["tight"].config(gains="high")
         >>> cfg.scene.clearance, cfg.gains.translational_stiffness[0]
         (0.001, 2000.0)

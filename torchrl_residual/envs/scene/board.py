@@ -1,9 +1,9 @@
 """The insertion scene of the paper's experiment (Sec. IV) as dm_control entities: the board and the arena.
 
 :class:`UbongoBoard` is the target object (base plate, blue and green polycubes, the target frame T) built
-from a :class:`~torchrl_residual.envs.layout.SceneConfig`; :func:`build_arena` composes it with the
-:class:`~torchrl_residual.envs.panda.Panda` holding the red shape. ``SceneConfig`` and the polycube helpers
-of :mod:`torchrl_residual.envs.layout` are re-exported here.
+from a :class:`~torchrl_residual.envs.scene.layout.SceneConfig`; :func:`build_arena` composes it with the
+:class:`~torchrl_residual.envs.robot.panda.Panda` holding the red shape. ``SceneConfig`` and the polycube
+helpers of :mod:`torchrl_residual.envs.scene.layout` are re-exported here.
 """
 
 from __future__ import annotations
@@ -11,8 +11,10 @@ from __future__ import annotations
 import numpy as np
 from dm_control import composer, mjcf
 
-from torchrl_residual.envs.gains import UnmodelledEffects
-from torchrl_residual.envs.layout import (
+from torchrl_residual.envs.poses import site_pose
+from torchrl_residual.envs.robot.gains import UnmodelledEffects
+from torchrl_residual.envs.robot.panda import Panda
+from torchrl_residual.envs.scene.layout import (
     POLYCUBES,
     RGBA,
     SceneConfig,
@@ -21,8 +23,6 @@ from torchrl_residual.envs.layout import (
     polycube_boxes,
     wall_boxes,
 )
-from torchrl_residual.envs.panda import Panda
-from torchrl_residual.envs.poses import site_pose
 
 __all__ = [
     "POLYCUBES",
@@ -188,7 +188,7 @@ def build_arena(config: SceneConfig | None = None, effects: UnmodelledEffects | 
 
     Examples:
         >>> from dm_control import mjcf
-        >>> from torchrl_residual.envs.scene import build_arena
+        >>> from torchrl_residual.envs.scene.board import build_arena
         >>> arena, panda, board = build_arena()
         >>> physics = mjcf.Physics.from_mjcf_model(arena.mjcf_model)
         >>> board.target_pose(physics).tolist()  # T: on the plate top, axis-aligned with the world

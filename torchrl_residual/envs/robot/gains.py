@@ -1,11 +1,11 @@
 """Gains of the Cartesian impedance law (paper Sec. III-A) and the unmodelled effects of the simulated robot.
 
 :class:`ImpedanceGains` holds ``K_p``, ``K_q``, ``D`` and the null-space, filter and torque-rate settings of
-the law in :mod:`torchrl_residual.envs.impedance_law`. :class:`UnmodelledEffects` lists where the controller's
-model and the simulated robot differ: the red shape's mass left out of the controller's gravity model, joint
-friction the controller does not compensate (applied to the model by
-:func:`~torchrl_residual.envs.scene.build_arena`), and a grasp offset in what the nominal assumes (applied by
-the task).
+the law in :mod:`torchrl_residual.envs.robot.impedance_law`. :class:`UnmodelledEffects` lists where the
+controller's model and the simulated robot differ: the red shape's mass left out of the controller's gravity
+model, joint friction the controller does not compensate (applied to the model by
+:func:`~torchrl_residual.envs.scene.board.build_arena`), and a grasp offset in what the nominal assumes
+(applied by the task).
 """
 
 from __future__ import annotations

@@ -29,7 +29,7 @@
 
   Geometry is simple: capsules/cylinders/boxes, used both for rendering and for collision. Arm geoms have
   conaffinity 0 (no self-collision, they still hit the board); the fingers are fixed geoms of the hand body
-  (closed, no finger joints). The red shape is added as a child body of the hand by `torchrl_residual.envs.panda.Panda`.
+  (closed, no finger joints). The red shape is added as a child body of the hand by `torchrl_residual.envs.robot.panda.Panda`.
   Names are unique over bodies, sites, joints, geoms (pytorch-kinematics turns every site into a frame).
 -->
 <mujoco model="panda">

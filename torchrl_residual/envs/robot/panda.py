@@ -3,7 +3,7 @@
 The MJCF (``assets/panda.xml``) is our own, written from Franka's published modified-DH table, limits and the
 identified dynamics of Gaz et al. (RA-L 2019); see the comment at its top. The red shape (the paper's
 *interest object*, Sec. IV) is a rigid child body of the hand, built from
-:class:`~torchrl_residual.envs.scene.SceneConfig`: the grasp ``X_IE`` (TCP pose in the interest frame I,
+:class:`~torchrl_residual.envs.scene.board.SceneConfig`: the grasp ``X_IE`` (TCP pose in the interest frame I,
 Sec. III-D) is therefore exact and fixed by the model.
 
 Names below are entity-local; once attached to an arena, MuJoCo names are prefixed with ``"panda/"``
@@ -17,8 +17,8 @@ import os
 import numpy as np
 from dm_control import composer, mjcf
 
-from torchrl_residual.envs.layout import RGBA, SceneConfig, geom_friction, polycube_boxes
 from torchrl_residual.envs.poses import pose_inv, pose_mul, site_pose
+from torchrl_residual.envs.scene.layout import RGBA, SceneConfig, geom_friction, polycube_boxes
 
 __all__ = [
     "MODEL_XML",
@@ -81,8 +81,8 @@ HAND_MASS = 0.73
 GRASP_QUAT = np.array([0.0, 1.0, 0.0, 0.0])
 
 #: A comfortable configuration with the hand pointing down and I (the red shape) 15 cm straight above its goal
-#: in the default scene: :func:`torchrl_residual.envs.kinematics.solve_ik` from (0, 0, 0, -2, 0, 2, pi/4),
-#: rounded to 1e-4 rad (checked in tests/test_panda_model.py).
+#: in the default scene: :func:`torchrl_residual.envs.robot.kinematics.solve_ik` from (0, 0, 0, -2, 0, 2,
+#: pi/4), rounded to 1e-4 rad (checked in tests/test_panda_model.py).
 HOME_QPOS = np.array([0.0332, 0.0731, 0.0324, -2.2193, -0.0032, 2.2924, 0.8530])
 
 
@@ -101,8 +101,8 @@ class Panda(composer.Entity):
     Args:
         config: the scene configuration (red shape, its mass, cube size, friction, grasp height).
         frictionloss_scale: the arm joints' ``frictionloss`` is the MJCF value times this (0: none);
-            :func:`~torchrl_residual.envs.scene.build_arena` passes
-            :attr:`~torchrl_residual.envs.gains.UnmodelledEffects.frictionloss_scale`.
+            :func:`~torchrl_residual.envs.scene.board.build_arena` passes
+            :attr:`~torchrl_residual.envs.robot.gains.UnmodelledEffects.frictionloss_scale`.
 
     The red shape body :data:`RED_SHAPE_BODY` carries the interest site :data:`INTEREST_SITE` = frame I
     (origin at the centre of the bottom face of its reference cube). Its cubes are box geoms with masses

@@ -1,6 +1,6 @@
 """The nominal-only baseline of the paper (Sec. IV-B): follow the conditioned ProMP mean with the controller.
 
-``python -m torchrl_residual.envs.nominal_check --episodes 50 [--gains low|high] [--seed 0] [--task T]``
+``python -m torchrl_residual.envs.tools.nominal_check --episodes 50 [--gains low|high] [--seed 0] [--task T]``
 fits the ProMP (Sec. III-B) on the task's demonstrations' positions and the orientation mean (Sec. III-D) on
 their quaternions, conditions it on each episode's observed start position, maps the interest-object pose to
 the end-effector with the *assumed* grasp (``X_TE = X_TI X_IE``) and sends it as the env's action. It prints
@@ -26,7 +26,7 @@ import torch
 from torchrl_residual import geometry as geo
 from torchrl_residual.argtypes import at_least, json_object
 from torchrl_residual.envs import headless_rendering
-from torchrl_residual.envs.gains import GAIN_PRESETS
+from torchrl_residual.envs.robot.gains import GAIN_PRESETS
 
 __all__ = ["NominalPlanner", "run_nominal_check", "main"]
 
@@ -138,14 +138,14 @@ def run_nominal_check(
 ) -> dict:
     """Run ``episodes`` nominal-only episodes and summarise them (one dict, the CLI's JSON line).
 
-    ``task``: a name in :data:`~torchrl_residual.envs.tasks.TASKS` (its scene, start region and, when
+    ``task``: a name in :data:`~torchrl_residual.envs.scene.tasks.TASKS` (its scene, start region and, when
     ``demos`` is ``None``, its demonstrations); ``None``: the default env and the shipped default set."""
     from torchrl_residual.envs.env import make_env
 
     if episodes < 1:
         raise ValueError(f"episodes: must be a positive integer, got {episodes}")
     if task is not None and demos is None:
-        from torchrl_residual.envs.tasks import task_demonstrations
+        from torchrl_residual.envs.scene.tasks import task_demonstrations
 
         demos = task_demonstrations(task)
     env = make_env(seed=seed, gains=gains, task=task, **overrides)
@@ -188,7 +188,7 @@ def main(argv: list[str] | None = None) -> dict:
         "--demos", default=None, help="demonstrations (.npz or directory of .csv); default shipped"
     )
     parser.add_argument("--num-basis", type=at_least(1), default=10)
-    parser.add_argument("--task", default=None, help="a task of envs.tasks.TASKS (default: the default env)")
+    parser.add_argument("--task", default=None, help="a task (envs.scene.tasks.TASKS; default: the default)")
     parser.add_argument(
         "--config",
         type=json_object,
@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> dict:
     )
     args = parser.parse_args(argv)
     if args.task is not None:
-        from torchrl_residual.envs.tasks import TASKS
+        from torchrl_residual.envs.scene.tasks import TASKS
 
         if args.task not in TASKS:
             parser.error(f"--task: unknown task {args.task!r}; known tasks: {sorted(TASKS)}")

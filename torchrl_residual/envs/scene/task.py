@@ -12,7 +12,7 @@ with success when the red shape is within 5 mm and 5 degrees of its inserted pos
 Frames: the controller works in MuJoCo's world frame W; actions and observations are in T, fixed in the world
 (``X_WT`` from the board's ``target_site``). The grasp ``X_IE`` the model holds is the *true* one; the nominal
 and the ``interest_pose`` observation use the *assumed* one, off by the configured grasp error
-(:class:`~torchrl_residual.envs.gains.UnmodelledEffects`); reward and success use the true red shape
+(:class:`~torchrl_residual.envs.robot.gains.UnmodelledEffects`); reward and success use the true red shape
 pose.
 
 Time is counted in policy steps (an integer counter), never in accumulated float seconds.
@@ -30,11 +30,11 @@ from torchrl_residual import geometry as geo
 from torchrl_residual.demos import GOAL_POSE
 from torchrl_residual.envs import poses
 from torchrl_residual.envs.config import UbongoEnvConfig
-from torchrl_residual.envs.controller import CartesianImpedanceController
-from torchrl_residual.envs.kinematics import IKConvergenceError, solve_ik
-from torchrl_residual.envs.panda import HOME_QPOS
 from torchrl_residual.envs.poses import IDENTITY_POSE, pose_inv, pose_mul, site_pose
-from torchrl_residual.envs.scene import build_arena
+from torchrl_residual.envs.robot.controller import CartesianImpedanceController
+from torchrl_residual.envs.robot.kinematics import IKConvergenceError, solve_ik
+from torchrl_residual.envs.robot.panda import HOME_QPOS
+from torchrl_residual.envs.scene.board import build_arena
 
 __all__ = ["UbongoInsertion", "pose_reward", "episode_seed"]
 

@@ -1,7 +1,7 @@
 """Native (C) 1 kHz loop of the Cartesian impedance controller (paper Sec. III-A), built at first use.
 
 ``impedance.c`` runs the per-tick law of
-:class:`~torchrl_residual.envs.controller.CartesianImpedanceController` and the whole control step
+:class:`~torchrl_residual.envs.robot.controller.CartesianImpedanceController` and the whole control step
 (set-point filter, law, ``ctrl``, ``mj_step2`` + ``mj_step1``, warning check) in one call per policy step,
 where the Python loop makes about 30 NumPy/MuJoCo calls per tick (``benchmarks/env_step.py`` times both;
 ``tests/test_native_loop.py`` checks them against each other).
@@ -187,11 +187,11 @@ class _Controller(ctypes.Structure):
 class NativeLoop:
     """The native law and control step bound to one controller's state buffers (shared, not copied).
 
-    Built by :class:`~torchrl_residual.envs.controller.CartesianImpedanceController` (``loop="native"``);
-    the controller's set-point, filter state, null-space posture and torque-rate state are the very arrays
-    the C code reads and writes, so the Python and native ticks can be mixed freely. With the
-    pytorch-kinematics backend the controller's exported chain (``controller.chain_arrays``,
-    :func:`~torchrl_residual.envs.kinematics.export_chain`) and its root pose in the world (set at each
+    Built by :class:`~torchrl_residual.envs.robot.controller.CartesianImpedanceController`
+    (``loop="native"``); the controller's set-point, filter state, null-space posture and torque-rate state
+    are the very arrays the C code reads and writes, so the Python and native ticks can be mixed freely. With
+    the pytorch-kinematics backend the controller's exported chain (``controller.chain_arrays``,
+    :func:`~torchrl_residual.envs.robot.kinematics.export_chain`) and its root pose in the world (set at each
     ``reset``) give the C code the TCP pose and Jacobian instead of MuJoCo.
     """
 

@@ -25,7 +25,7 @@ import torch
 from pytorch_kinematics import frame as pk_frame
 from pytorch_kinematics import transforms as pkt
 
-from torchrl_residual.envs import panda as _panda
+from torchrl_residual.envs.robot import panda as _panda
 
 __all__ = [
     "dh_forward_kinematics",
@@ -114,8 +114,8 @@ def build_chain(
 
     Built from the compiled model (no XML reload, no mesh paths), starting at the robot base body, so other
     bodies of the scene (free joints, the board) are not visited. Poses and Jacobians are expressed in the
-    base frame (the world frame in :func:`~torchrl_residual.envs.scene.build_arena`, where the base sits at
-    the origin).
+    base frame (the world frame in :func:`~torchrl_residual.envs.scene.board.build_arena`, where the base
+    sits at the origin).
 
     Args:
         physics_or_model: a dm_control ``Physics`` or a ``mujoco.MjModel``.

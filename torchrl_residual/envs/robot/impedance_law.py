@@ -12,9 +12,9 @@ franka_ros, which also adds the null-space posture term. ``q_des ⊖ q = log(q_d
 axis-angle error (:func:`torchrl_residual.geometry.quat_difference`). The commanded torque is then
 rate-limited and clipped to the actuator limits.
 
-:class:`~torchrl_residual.envs.controller.CartesianImpedanceController` runs the same law every 1 ms tick on
-a MuJoCo model; ``tests/test_controller.py`` and ``tests/test_native_loop.py`` check its Python and native
-loops against this function tick by tick.
+:class:`~torchrl_residual.envs.robot.controller.CartesianImpedanceController` runs the same law every 1 ms
+tick on a MuJoCo model; ``tests/test_controller.py`` and ``tests/test_native_loop.py`` check its Python and
+native loops against this function tick by tick.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ import math
 import numpy as np
 import torch
 
-from torchrl_residual.envs.gains import ImpedanceGains
+from torchrl_residual.envs.robot.gains import ImpedanceGains
 
 __all__ = ["impedance_torque"]
 

@@ -1,12 +1,12 @@
 """Episode video and snapshot strip of the Ubongo insertion, like the paper's Fig. 4/5.
 
-``python -m torchrl_residual.envs.video --out episode.mp4 [--strip strip.png] [--policy nominal|zero]
+``python -m torchrl_residual.envs.tools.video --out episode.mp4 [--strip strip.png] [--policy nominal|zero]
 [--task T]`` renders one episode of a task (default: the default env) headless (``MUJOCO_GL=egl``): one frame
 per 10 Hz policy step (plus the start), written as an MP4 at 10 frames per second (real time) with
 imageio/ffmpeg, and optionally a strip of 5 frames evenly spaced over the episode. Policies: ``nominal``
 follows the conditioned ProMP mean (the paper's nominal-only baseline,
-:mod:`torchrl_residual.envs.nominal_check`); ``zero`` commands the start pose throughout (no motion), which
-shows what the controller alone does with the unmodelled block mass.
+:mod:`torchrl_residual.envs.tools.nominal_check`); ``zero`` commands the start pose throughout (no motion),
+which shows what the controller alone does with the unmodelled block mass.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import torch
 
 from torchrl_residual.argtypes import at_least
 from torchrl_residual.envs import headless_rendering
-from torchrl_residual.envs.gains import GAIN_PRESETS
+from torchrl_residual.envs.robot.gains import GAIN_PRESETS
 
 __all__ = ["record_episode", "save_strip", "main"]
 
@@ -35,14 +35,14 @@ def record_episode(
         frames.append(e.render(height=height, width=width))
 
     if policy == "nominal":
-        from torchrl_residual.envs.nominal_check import NominalPlanner, run_episode
+        from torchrl_residual.envs.tools.nominal_check import NominalPlanner, run_episode
 
         planner = NominalPlanner.from_demonstrations(
             demos, grasp=env.grasp_pose, max_steps=env.config.max_steps, nominal_steps=nominal_steps
         )
         outcome = run_episode(env, planner, on_step=grab)
     elif policy == "zero":
-        from torchrl_residual.envs.nominal_check import run_episode
+        from torchrl_residual.envs.tools.nominal_check import run_episode
 
         class _Hold:  # the start pose at every step
             def plan(self, start_position):
@@ -97,10 +97,10 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--width", type=at_least(16), default=640)
     parser.add_argument("--nominal-steps", type=at_least(2), default=80)
     parser.add_argument("--demos", default=None, help="demonstrations for the nominal (default: the task's)")
-    parser.add_argument("--task", default=None, help="a task of envs.tasks.TASKS (default: the default env)")
+    parser.add_argument("--task", default=None, help="a task (envs.scene.tasks.TASKS; default: the default)")
     args = parser.parse_args(argv)
     if args.task is not None:
-        from torchrl_residual.envs.tasks import TASKS, task_demonstrations
+        from torchrl_residual.envs.scene.tasks import TASKS, task_demonstrations
 
         if args.task not in TASKS:
             parser.error(f"--task: unknown task {args.task!r}; known tasks: {sorted(TASKS)}")
