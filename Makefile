@@ -19,7 +19,7 @@ train: $(PY)
 
 test: $(PY)
 	$(PY) -m ruff check .
-	$(PY) -m pytest -m "not slow" -q -n 2
+	$(PY) -m pytest -m "not slow" -q -n 2 --dist worksteal
 
 docs: $(PY)
 	$(PY) -m sphinx -W --keep-going -q -b html docs docs/_build/html

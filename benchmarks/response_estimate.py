@@ -7,7 +7,7 @@ step where the run's gate opens (``eval/gate_open_step``: the steps the estimate
 ones) and the run's lead, then prints one JSON line per run with both rows and the relative difference per
 axis (``estimate / tool - 1``).
 
-    .venv/bin/python benchmarks/response_estimate.py RUN_DIR [RUN_DIR ...] [--t0 N] [--starts 3]
+    .venv/bin/python benchmarks/response_estimate.py RUN_DIR [RUN_DIR ...] [--t0 N] [--starts 10]
 """
 
 from __future__ import annotations
@@ -35,21 +35,23 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--t0", type=int, default=None, help="the tool's step (default: the gate's opening)")
-    parser.add_argument("--starts", type=int, default=3)
+    parser.add_argument("--starts", type=int, default=10, help="the tool's starts (default 10)")
     args = parser.parse_args(argv)
     from torchrl_residual.diagnostics import step_response
 
-    out = []
+    out, tools = [], {}  # the tool's row per (task, lead, t0): the same for every seed
     for run in args.runs:
         estimate, lead = last_estimate(run)
         summary = json.loads((run / "summary.json").read_text())
         task = summary.get("config", {}).get("env", {}).get("task", "screw")
         adaptation = summary.get("adaptation", "variance")
         t0 = args.t0 if args.t0 is not None else int(summary.get("eval/gate_open_step") or 15)
-        with contextlib.redirect_stdout(io.StringIO()):
-            tool = step_response.main(
-                ["--lead", str(lead), "--t0", str(t0), "--starts", str(args.starts), f"env.task={task}"]
-            )["response"]
+        if (task, lead, t0) not in tools:
+            with contextlib.redirect_stdout(io.StringIO()):
+                tools[task, lead, t0] = step_response.main(
+                    ["--lead", str(lead), "--t0", str(t0), "--starts", str(args.starts), f"env.task={task}"]
+                )["response"]
+        tool = tools[task, lead, t0]
         row = {
             "run": str(run),
             "task": task,

@@ -91,7 +91,8 @@ def _collected(episodes):
 
 
 def test_directional_targets_estimate_the_response_and_the_lead():
-    targets = _targets(TargetConfig(interest_offset="none"))
+    estimate = {"interest_offset": "none", "lead": "estimate", "response": "estimate"}
+    targets = _targets(TargetConfig(**estimate))
     episodes = _episodes(10, lag=0.3)
     targets.add(_collected(episodes[:2]))
     assert not targets.ready and len(targets) == 0  # 60 gated steps: no fit, no targets yet
@@ -101,7 +102,7 @@ def test_directional_targets_estimate_the_response_and_the_lead():
     torch.testing.assert_close(targets.gain, torch.full((6,), 1 / 0.51), atol=1e-2, rtol=0)
     metrics = targets.metrics()
     assert metrics["lead"] == 2.0 and metrics["response_x"] == pytest.approx(0.51, abs=2e-3)
-    restored = _targets(TargetConfig(interest_offset="none"))
+    restored = _targets(TargetConfig(**estimate))
     restored.load_state_dict(targets.state_dict())
     assert restored.lead == 2 and torch.equal(restored.response, targets.response)
     assert len(restored) == len(targets)
@@ -113,11 +114,11 @@ def test_fixed_numbers_are_used_as_given_and_the_gain_is_capped():
     torch.testing.assert_close(targets.gain, torch.tensor([2.0, 2.0, 2.0, 10.0, 5.0, 5.0]))
     assert TargetConfig(response=[0.5] * 5).check()[0][0] == "response"
     assert TargetConfig(lead=-1).check()[0][0] == "lead"
-    assert TargetConfig().check() == []
+    assert TargetConfig().check() == [] and TargetConfig(response="estimate", lead="estimate").check() == []
 
 
 def test_the_default_learner_estimates_the_toys_response_and_inserts(tmp_path):
-    """The default learner, with no response or lead in its config, fits the toy's first-order response
+    """The default learner with ``response`` and ``lead`` estimated fits the toy's first-order response
     (half the pose error closed per step: r(d) = 1 - 0.5^d) and learns the toy's tracking bias with it."""
     from hydra import compose, initialize_config_dir
 
@@ -127,7 +128,8 @@ def test_the_default_learner_estimates_the_toys_response_and_inserts(tmp_path):
     overrides = ["env=toy", "+env.config.bias=[0.004,-0.004,0.0]", "env.config.goal_tolerance=0.003",
                  "logger=none", "progress=false", "residual.nominal_steps=15", "adaptation=always",
                  "eval.episodes=5", "eval.every_frames=100", "checkpoint.every_frames=0",
-                 "total_frames=400"]  # fmt: skip
+                 "total_frames=400", "agent.target.response=estimate",
+                 "agent.target.lead=estimate"]  # fmt: skip
     with initialize_config_dir(config_dir=conf, version_base="1.3"):
         summary = train(compose("config", overrides=overrides), tmp_path)
     assert summary["agent"] == "sac_directional"
@@ -136,3 +138,15 @@ def test_the_default_learner_estimates_the_toys_response_and_inserts(tmp_path):
     for axis in ("x", "y", "z"):
         assert summary[f"train/response_{axis}"] == pytest.approx(1 - 0.5**lead, abs=0.02)
     assert summary["eval/success_rate"] >= 0.8
+
+
+def test_any_pose_env_rollout_gives_the_response():
+    """The estimate reads only a pose and the set-point sent: a plain PoseLagEnv rollout, its ``action`` the
+    set-point and no gate, gives the same first-order response."""
+    env = PoseLagEnv(horizon=30, lag=0.4, seed=1)
+    probe = _Probe(torch.Generator().manual_seed(1))
+    rollouts = [env.rollout(30, probe) for _ in range(8)]
+    stats = [response_statistics(r, setpoint_key="action", beta_key=None) for r in rollouts]
+    curve = estimate_response(stats)
+    d = torch.arange(1, HORIZON + 1, dtype=torch.float32)[:, None]
+    torch.testing.assert_close(curve, (1 - 0.6**d).expand(HORIZON, 6), atol=2e-3, rtol=0)

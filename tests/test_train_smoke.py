@@ -228,9 +228,7 @@ if __name__ == "__main__":
 
 @pytest.mark.parametrize("adaptation", ["always", "variance", "distance", "time", "delayed"])
 def test_the_directional_learner_trains_under_every_adaptation(tmp_path, adaptation):
-    # the response and the lead fixed: 100 frames are too few gated steps for their estimate
-    fixed = ["agent.target.lead=1", "agent.target.response=[0.5,0.5,0.5,0.5,0.5,0.5]"]
-    summary = train(_toy(adaptation, "agent=directional", "total_frames=100", *fixed), tmp_path)
+    summary = train(_toy(adaptation, "agent=directional", "total_frames=100"), tmp_path)
     rows = _rows(tmp_path / "metrics.csv")
     assert summary["frames"] == 100 and summary["episodes"] >= 5  # 20-step episodes or shorter
     stored = float(rows[-1]["train/stored_targets"])  # the gated steps of the finished episodes

@@ -271,9 +271,11 @@ def write_report(study: Path, out: Path, window: int = 10) -> dict[str, list[dic
     learners = load_runs(study)
     out.mkdir(parents=True, exist_ok=True)
     lines = [f"# Results of {study}", ""]
-    if _cover(learners, out / "cover.png"):
-        lines += ["![the scene and the eval success under the variance gate](cover.png)", ""]
     tasks = run_tasks(study)
+    cover_task = None if len(tasks) == 1 else ("screw" if "screw" in tasks else tasks[0])
+    if _cover(learners if cover_task is None else load_runs(study, task=cover_task), out / "cover.png"):
+        shown = "" if cover_task is None else f" (task `{cover_task}`)"
+        lines += [f"![the scene and the eval success under the variance gate{shown}](cover.png)", ""]
     if len(tasks) == 1:
         section, tables, best = _learner_sections(learners, out, window)
         lines += section

@@ -16,9 +16,9 @@ agent:
   init_random_frames: 0     # the policy acts from the first frame (its mean starts at the zero residual)
   target:
     reference: interest_goal
-    lead: estimate          # d: steps between a set-point change and the error it answers; estimate | an int
+    lead: 5                 # d: steps between a set-point change and the error it answers | estimate
     gain: 1.0
-    response: estimate      # r(d) per axis, fit to the episodes (training/response.py) | 6 numbers
+    response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]  # r(d) per axis: the step response | estimate (training/response.py)
     max_gain: 10.0          # G = L / r(d) at most this per axis
     keep_episodes: 60
     interest_offset: from_reward  # fit the interest object's unobserved offset (a grasp error) to the rewards | none

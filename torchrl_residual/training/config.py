@@ -249,15 +249,15 @@ class TargetConfig:
     mapped back through the gate's composition to a residual.
 
     ``response`` is the fraction of a set-point step that the pose shows ``lead`` steps later, per axis
-    (x, y, z, then rotations about x, y, z). ``"estimate"`` (the default, for both) fits them to the
-    learner's own episodes after each one (:mod:`~torchrl_residual.training.response`); numbers fix them
-    (``docs/learners.md``: a step response of the low-gain env). Each gain is at most ``max_gain``.
+    (x, y, z, then rotations about x, y, z): by default the step response of the low-gain env
+    (``docs/learners.md``); ``"estimate"`` (for either) fits them to the learner's own episodes after each
+    one (:mod:`~torchrl_residual.training.response`). Each gain is at most ``max_gain``.
     """
 
     reference: str = one_of("interest_goal", ("interest_goal", "ee_goal", "ee_nominal"))
-    lead: Any = "estimate"  # d: steps between a set-point change and the error it answers, or "estimate"
+    lead: Any = 5  # d: steps between a set-point change and the error it answers, or "estimate"
     gain: float = bounded(1.0, gt=0.0)  # L: 1 is a full Newton step
-    response: Any = "estimate"  # 6 fractions (x, y, z, rot x, y, z) or "estimate"
+    response: Any = field(default_factory=lambda: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17])  # or "estimate"
     max_gain: float = bounded(10.0, gt=0.0)  # the largest G per axis (an axis the set-point barely moves)
     keep_episodes: int = bounded(60, ge=1)  # the targets of the last N episodes are regressed on
     # from_reward: the interest object's unobserved offset (a grasp error) fit to the rewards | none

@@ -29,6 +29,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.utils import NestedKey
 
 from torchrl_residual.geometry import quat_difference, quat_normalize
 
@@ -48,26 +49,37 @@ def pose_path(pose: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     return torch.cat([pose[:, :3].double(), rotation], -1)
 
 
-def _episode_rows(episode: TensorDictBase, horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+def _episode_rows(episode: TensorDictBase, horizon: int, keys: tuple) -> tuple[torch.Tensor, torch.Tensor]:
     """The regressors ``[N, K, 6]`` and the pose changes ``[N, 6]`` of one episode's first ``K`` gated
     steps."""
-    c_pose = torch.cat([episode["ee_pose"], episode["next", "ee_pose"][-1:]])  # [T + 1, 7]
+    pose_key, setpoint_key, beta_key = keys
+    c_pose = torch.cat([episode[pose_key], episode["next", pose_key][-1:]])  # [T + 1, 7]
     reference = c_pose[0, 3:]
     c = pose_path(c_pose, reference)  # [T + 1, 6]
-    s = pose_path(episode["next", "env_action"], reference)  # [T, 6]
+    s = pose_path(episode[setpoint_key], reference)  # [T, 6]
     ds = s - torch.cat([c[:1], s[:-1]])  # [T, 6]: s_t - s_{t-1}, s_{-1} = c_0
     padded = torch.cat([ds.new_zeros(horizon - 1, 6), ds])  # [T + K - 1, 6]
     history = padded.unfold(0, horizon, 1).flip(-1).transpose(1, 2)  # [T, K, 6]: ds_t, ds_{t-1}, ...
-    gated = (episode["beta"].reshape(-1) > 1e-3).nonzero().reshape(-1)[:horizon]  # [N <= K] step indices
+    beta = episode[beta_key].reshape(-1) if beta_key is not None else torch.ones(len(s))  # [T]
+    gated = (beta > 1e-3).nonzero().reshape(-1)[:horizon]  # [N <= K] step indices
     return history[gated], (c[1:] - c[:-1])[gated]
 
 
-def response_statistics(episode: TensorDictBase, horizon: int = HORIZON) -> tuple[torch.Tensor, ...]:
+def response_statistics(
+    episode: TensorDictBase,
+    horizon: int = HORIZON,
+    pose_key: NestedKey = "ee_pose",
+    setpoint_key: NestedKey = ("next", "env_action"),
+    beta_key: NestedKey | None = "beta",
+) -> tuple[torch.Tensor, ...]:
     """One episode's share of the least-squares fit: ``X^T X [6, K, K]``, ``X^T y [6, K]`` per axis and the
-    number of its gated steps ``[]`` (the normal equations add over episodes).
+    number of its rows ``[]`` (the normal equations add over episodes).
 
-    ``episode [T]`` holds ``ee_pose``, ``beta`` and ``("next", "ee_pose")``, ``("next", "env_action")``."""
-    x, y = _episode_rows(episode, horizon)  # [N, K, 6], [N, 6]
+    ``episode [T]`` holds the pose before each step ``pose_key`` and after it ``("next", pose_key)``
+    (``[T, 7]``: position, unit quaternion), the set-point the env received ``setpoint_key`` ``[T, 7]`` and
+    the residual's weight ``beta_key`` ``[T, 1]`` (``None``: every step counts, an env without a gate): any
+    env's rollout whose action is a pose set-point."""
+    x, y = _episode_rows(episode, horizon, (pose_key, setpoint_key, beta_key))  # [N, K, 6], [N, 6]
     x = x.permute(2, 0, 1)  # [6, N, K]
     return x.transpose(1, 2) @ x, (x.transpose(1, 2) @ y.T.unsqueeze(-1)).squeeze(-1), torch.tensor(len(y))
 
