@@ -47,3 +47,4 @@ bench: $(PY)
 	$(PY) benchmarks/transforms.py
 	$(PY) benchmarks/env_step.py
 	$(PY) benchmarks/sac_update.py
+	$(PY) benchmarks/tasks.py
