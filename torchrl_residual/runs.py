@@ -29,7 +29,7 @@ class Run:
         self.episodes = _read_csv(episodes) if episodes.exists() else []
         self.agent, self.strategy = self.summary["agent"], self.summary["adaptation"]
         self.budget = int(self.summary["config"]["total_frames"])
-        self.task = self.summary["config"].get("env", {}).get("task") or "screw"  # earlier runs: the default
+        self.task = summary_task(self.summary)
 
 
 def _read_csv(path: Path) -> list[dict[str, float]]:
@@ -37,9 +37,18 @@ def _read_csv(path: Path) -> list[dict[str, float]]:
         return [{k: float(v) for k, v in row.items() if v not in ("", None)} for row in csv.DictReader(f)]
 
 
+def summary_task(summary: dict) -> str:
+    """The task (``env.task``) of a run's ``summary.json``; runs from before the task family: the default."""
+    return summary["config"].get("env", {}).get("task") or "screw"
+
+
+def _task_of(path: Path) -> str:
+    return summary_task(json.loads(path.read_text()))
+
+
 def run_tasks(study: Path) -> list[str]:
-    """The tasks (``env.task``) of the run dirs below ``study``, sorted."""
-    return sorted({Run(p.parent).task for p in Path(study).rglob("summary.json")})
+    """The tasks (``env.task``) of the run dirs below ``study``, sorted (read from their summaries only)."""
+    return sorted({_task_of(p) for p in Path(study).rglob("summary.json")})
 
 
 def load_runs(
@@ -55,8 +64,8 @@ def load_runs(
     study = Path(study)
     if not study.is_dir():
         raise ValueError(f"report: {study} is not a directory")
-    runs = [Run(p.parent) for p in sorted(study.rglob("summary.json"))]
-    runs = [r for r in runs if task is None or r.task == task]
+    paths = sorted(study.rglob("summary.json"))
+    runs = [Run(p.parent) for p in paths if task is None or _task_of(p) == task]
     if not runs:
         raise ValueError(f"report: no run directories (with a summary.json) below {study}")
     groups: dict[str, dict[str, list[Run]]] = defaultdict(lambda: defaultdict(list))

@@ -15,7 +15,7 @@ so :math:`r_i(d)` is the step response ``d`` steps after a set-point step, what
 ``python -m torchrl_residual.diagnostics.step_response`` measures by two rollouts from one start. The rows
 of the fit are the first ``K`` gated steps of each episode (``beta > 0``: where the residual reaches the env
 and its corrections begin, in free motion); later steps carry the contact with the target, where the pose
-cannot follow the set-point and a linear response does not hold (with every gated step the fit reads 10-30 %
+cannot follow the set-point and a linear response does not hold (with every gated step the fit reads 19-30 %
 less than the step response of free motion on the default task). The regressors reach back over the whole
 episode. Positions are in the env's frame, rotations are
 rotation vectors relative to the episode's first orientation. The lead is the first ``d`` at which the

@@ -153,7 +153,6 @@ class DirectionalTargets:
         fixed = cfg.response != "estimate"
         self.response = torch.tensor(cfg.response, dtype=torch.float32) if fixed else None
         self.lead = None if cfg.lead == "estimate" else int(cfg.lead)
-        self.curve: torch.Tensor | None = None  # [K, 6], the fitted step response
         self.estimate_offset = cfg.interest_offset == "from_reward"
         self.keep_raw = self.estimate_offset or self.estimate_response
         if self.estimate_offset and reward_model is None:
@@ -234,7 +233,6 @@ class DirectionalTargets:
         curve = estimate_response(list(self.statistics))
         if curve is None:  # too few gated steps yet: keep the last fit
             return
-        self.curve = curve
         if self.cfg.lead == "estimate":
             self.lead = response_lead(curve)
         if self.cfg.response == "estimate":

@@ -16,7 +16,6 @@ torchrl_residual.envs.tools.nominal_check --task <name>``).
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -69,10 +68,6 @@ class InsertionTask:
         a dict for a section updates only the keys it names)."""
         base = UbongoEnvConfig(scene=self.scene, start_region=self.start_region, effects=self.effects)
         return base.replace(**overrides)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain nested dict (for ``summary.json`` and the report)."""
-        return dataclasses.asdict(self)
 
 
 def _screw(**scene: Any) -> SceneConfig:
