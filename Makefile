@@ -48,3 +48,4 @@ bench: $(PY)
 	$(PY) benchmarks/env_step.py
 	$(PY) benchmarks/sac_update.py
 	$(PY) benchmarks/tasks.py
+	$(PY) benchmarks/render.py

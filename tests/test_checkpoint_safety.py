@@ -30,6 +30,7 @@ from torchrl_residual.training.checkpoint import (
     tensordict_from_plain,
     tensordict_to_plain,
 )
+from torchrl_residual.training.validation import UsageError
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -92,16 +93,18 @@ def test_a_crafted_checkpoint_is_refused_without_running_its_payload(tmp_path, k
 
 def test_train_py_resume_and_the_diagnostics_refuse_a_crafted_checkpoint(tmp_path):
     run = tmp_path / "run"
-    first = _run(ROOT / "train.py", f"hydra.run.dir={run}", *TOY, "total_frames=100", "eval.video=false")
-    assert first.returncode == 0, first.stderr[-3000:]
+    train(_cfg(*TOY, "total_frames=100", "eval.video=false", "agent.updates_per_frame=0.25"), run)
     marker = tmp_path / "pwned"
-    # every kind is refused by the loader (the test above); the CLIs turn its two messages into usage errors
-    for kind in ("bare", "old"):
-        (run / "checkpoint.pt").write_bytes(_crafted(kind, marker))
-        resumed = _run(ROOT / "train.py", f"hydra.run.dir={run}", "resume=true", "total_frames=200")
-        assert resumed.returncode == 2, resumed.stderr[-3000:]
-        assert resumed.stderr.startswith("train.py: error: resume:") and "checkpoint.pt" in resumed.stderr
-        assert "Traceback" not in resumed.stderr and not marker.exists()
+    # every kind is refused by the loader with a ValueError (the test above); resume turns it into a usage
+    # error, which train.py prints without a traceback
+    (run / "checkpoint.pt").write_bytes(_crafted("old", marker))
+    with pytest.raises(UsageError, match=r"^resume: .*checkpoint\.pt.*earlier format"):
+        train(_cfg("resume=true", "total_frames=200"), run, overrides=["resume=true", "total_frames=200"])
+    (run / "checkpoint.pt").write_bytes(_crafted("bare", marker))
+    resumed = _run(ROOT / "train.py", f"hydra.run.dir={run}", "resume=true", "total_frames=200")
+    assert resumed.returncode == 2, resumed.stderr[-3000:]
+    assert resumed.stderr.startswith("train.py: error: resume:") and "checkpoint.pt" in resumed.stderr
+    assert "Traceback" not in resumed.stderr and not marker.exists()
     scripted = _run("-m", "torchrl_residual.diagnostics.scripted", "--policy", "checkpoint", "--run", run,
                     "--episodes", "1")  # fmt: skip
     assert scripted.returncode == 2 and "checkpoint.pt" in scripted.stderr, scripted.stderr[-3000:]
@@ -113,10 +116,13 @@ def _rows(path: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("agent", ["sac", "directional"])
-def test_a_resumed_and_extended_run_equals_the_uninterrupted_one(tmp_path, agent):
-    # 20-step episodes (no early termination): the checkpoint at 200 frames falls between two episodes
-    toy = [*TOY, "logger=none", f"agent={agent}", "env.config.goal_tolerance=0"]
+@pytest.mark.parametrize("agent, updates", [
+    ("sac", "agent.updates_per_frame=0.25"), ("directional", "agent.updates_per_episode=20"),
+])  # fmt: skip
+def test_a_resumed_and_extended_run_equals_the_uninterrupted_one(tmp_path, agent, updates):
+    # 20-step episodes (no early termination): the checkpoint at 200 frames falls between two episodes;
+    # fewer updates than the defaults: the state to restore is the same, the run cheaper
+    toy = [*TOY, "logger=none", f"agent={agent}", updates, "env.config.goal_tolerance=0"]
     train(_cfg(*toy, "total_frames=400"), tmp_path / "whole")
     train(_cfg(*toy, "total_frames=200"), tmp_path / "parts")
     state = load_checkpoint(tmp_path / "parts" / "checkpoint.pt")
@@ -159,7 +165,7 @@ def test_a_state_that_weights_only_loading_refuses_is_not_written(tmp_path):
 
 
 def test_an_earlier_format_checkpoint_converts_with_the_trusted_script_and_resumes(tmp_path):
-    toy = [*TOY, "logger=none", "agent=directional", "eval.video=false"]
+    toy = [*TOY, "logger=none", "agent=directional", "agent.updates_per_episode=20", "eval.video=false"]
     train(_cfg(*toy, "total_frames=200"), tmp_path)
     path = tmp_path / "checkpoint.pt"
     state = load_checkpoint(path)
@@ -195,9 +201,12 @@ def test_train_py_turns_bad_demonstrations_into_usage_errors(tmp_path):
     from torchrl_residual.demos import DEFAULT_DEMOS, load_demonstrations, write_csv_demonstration
 
     write_csv_demonstration(load_demonstrations(DEFAULT_DEMOS)[0], one / "demo_0.csv")
-    for demos, expected in ((tmp_path / "missing", "no such file or directory"), (one, "at least 2")):
-        out = _run(ROOT / "train.py", f"hydra.run.dir={tmp_path / 'run'}", "env=toy", f"demos={demos}",
-                   "logger=none", "progress=false")  # fmt: skip
-        assert out.returncode == 2, out.stderr[-3000:]
-        assert out.stderr.startswith("train.py: error: demos: ") and expected in out.stderr
-        assert "Traceback" not in out.stderr
+    missing = tmp_path / "missing"
+    out = _run(ROOT / "train.py", f"hydra.run.dir={tmp_path / 'run'}", "env=toy", f"demos={missing}",
+               "logger=none", "progress=false")  # fmt: skip
+    assert out.returncode == 2, out.stderr[-3000:]
+    assert out.stderr.startswith("train.py: error: demos: ") and "no such file or directory" in out.stderr
+    assert "Traceback" not in out.stderr
+    # a file that fails the validation: the same usage error (train.py prints it as above)
+    with pytest.raises(UsageError, match=r"^demos: .*at least 2"):
+        train(_cfg("env=toy", f"demos={one}", "logger=none", "progress=false"), tmp_path / "run2")

@@ -276,31 +276,29 @@ def test_the_default_learner_is_sac_steered_by_the_directional_term(tmp_path, mo
 
 
 def test_the_default_learner_gives_the_same_first_evaluations_for_the_same_seed(tmp_path):
-    a = train(_cfg(*TOY, "total_frames=200", "seed=2"), tmp_path / "a")
-    b = train(_cfg(*TOY, "total_frames=200", "seed=2"), tmp_path / "b")
+    fewer = "agent.updates_per_frame=0.25"  # the same comparison, cheaper
+    a = train(_cfg(*TOY, "total_frames=200", "seed=2", fewer), tmp_path / "a")
+    b = train(_cfg(*TOY, "total_frames=200", "seed=2", fewer), tmp_path / "b")
     assert _rows(tmp_path / "a" / "metrics.csv") == _rows(tmp_path / "b" / "metrics.csv")
     assert a["eval/return"] == b["eval/return"] and a["agent"] == "sac_directional"
 
 
 def test_same_seed_same_run(tmp_path):
-    a = train(_cfg("agent=directional", *TOY, "total_frames=200", "seed=2"), tmp_path / "a")
-    b = train(_cfg("agent=directional", *TOY, "total_frames=200", "seed=2"), tmp_path / "b")
+    fewer = "agent.updates_per_episode=20"  # the same comparison, cheaper
+    a = train(_cfg("agent=directional", *TOY, "total_frames=200", "seed=2", fewer), tmp_path / "a")
+    b = train(_cfg("agent=directional", *TOY, "total_frames=200", "seed=2", fewer), tmp_path / "b")
     ra, rb = _rows(tmp_path / "a" / "metrics.csv"), _rows(tmp_path / "b" / "metrics.csv")
     assert ra == rb and a["eval/return"] == b["eval/return"]
     assert ra[-1]["train/loss_directional"] not in ("", None)
 
 
 def test_resume_continues_the_learner_and_its_targets(tmp_path):
-    first = train(
-        _cfg("agent=directional", *TOY, "total_frames=200", "checkpoint.every_frames=100"), tmp_path
-    )
+    toy = ["agent=directional", *TOY, "agent.updates_per_episode=20", "checkpoint.every_frames=100"]
+    first = train(_cfg(*toy, "total_frames=200"), tmp_path)
     assert first["frames"] == 200
     state = load_checkpoint(tmp_path / "checkpoint.pt")
     assert len(state["learner"]["targets"]["episodes"]) > 0
-    resumed = train(
-        _cfg("agent=directional", *TOY, "total_frames=400", "checkpoint.every_frames=100", "resume=true"),
-        tmp_path,
-    )
+    resumed = train(_cfg(*toy, "total_frames=400", "resume=true"), tmp_path)
     rows = _rows(tmp_path / "metrics.csv")
     frames = [int(r["frames"]) for r in rows]
     assert frames == sorted(set(frames)) and frames[0] == 0 and frames[-1] == 400

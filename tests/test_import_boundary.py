@@ -7,6 +7,7 @@ packages are absent: ``sys.modules[name] = None`` makes ``import name`` raise an
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 import textwrap
@@ -33,12 +34,34 @@ def test_hiding_a_package_makes_its_import_fail():
     assert result.returncode != 0 and "ModuleNotFoundError" in result.stderr
 
 
-@pytest.mark.parametrize("module", ["torchrl_residual.transforms", "torchrl_residual.promp",
-                                    "torchrl_residual.geometry", "torchrl_residual.testing",
-                                    "torchrl_residual.demos"])  # fmt: skip
-def test_core_modules_import_without_the_simulator_and_training_stack(module):
-    result = _run(f"import {module}\n")
+CORE_MODULES = ("torchrl_residual.transforms", "torchrl_residual.promp", "torchrl_residual.geometry",
+                "torchrl_residual.testing", "torchrl_residual.demos")  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def core_imports() -> dict[str, str]:
+    """Each core module imported in one interpreter, in turn: ``{module: "" or its traceback}``. A hidden
+    package stays unimportable for every later module, so one interpreter checks each as a fresh one would."""
+    result = _run(
+        f"""
+        import importlib, json, traceback
+        out = {{}}
+        for module in {CORE_MODULES!r}:
+            try:
+                importlib.import_module(module)
+                out[module] = ""
+            except Exception:
+                out[module] = traceback.format_exc()
+        print(json.dumps(out))
+        """
+    )
     assert result.returncode == 0, result.stderr[-2000:]
+    return json.loads(result.stdout.splitlines()[-1])
+
+
+@pytest.mark.parametrize("module", CORE_MODULES)
+def test_core_modules_import_without_the_simulator_and_training_stack(core_imports, module):
+    assert core_imports[module] == "", core_imports[module][-2000:]
 
 
 def test_a_residual_env_runs_on_the_core_install():

@@ -39,6 +39,7 @@ def test_the_final_policy_video_and_figures_reach_the_run_dir_and_the_wandb_run(
                 "checkpoint.every_frames=0",
                 "eval.new_starts=0",
                 "agent=directional",
+                "agent.updates_per_episode=20",  # the media are checked, not the learning
                 "env.video.height=48",
                 "env.video.width=64",
             ],  # fmt: skip

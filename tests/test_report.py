@@ -18,7 +18,7 @@ from torchrl_residual.training import train
 ROOT = Path(__file__).resolve().parents[1]
 TOY = ["env=toy", "logger=none", "progress=false", "residual.nominal_steps=15", "eval.episodes=2",
        "eval.every_frames=50", "checkpoint.every_frames=0", "total_frames=100",
-       "agent=sac", "agent.init_random_frames=20"]  # fmt: skip
+       "agent=sac", "agent.init_random_frames=20", "agent.updates_per_frame=0.25"]  # fmt: skip
 
 
 @pytest.fixture(scope="module")

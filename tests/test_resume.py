@@ -19,6 +19,7 @@ from hydra import compose, initialize_config_dir
 from torchrl_residual.training import train
 from torchrl_residual.training.checkpoint import load_checkpoint, save_checkpoint
 from torchrl_residual.training.resume import override_keys, resumed_config
+from torchrl_residual.training.validation import UsageError
 
 ROOT = Path(__file__).resolve().parents[1]
 TOY = [
@@ -78,16 +79,18 @@ def test_override_keys_and_the_merge_keep_the_runs_config():
 
 
 def test_resume_extends_a_finished_run_with_its_own_config_and_refuses_other_changes(tmp_path):
-    first = _train_py(tmp_path, *TOY, "total_frames=300")
+    first = _train_py(tmp_path, *TOY, "total_frames=300", "agent.updates_per_frame=0.25")
     assert first.returncode == 0, first.stderr[-3000:]
     before = _digests(tmp_path)
     rows_before = _rows(tmp_path / "metrics.csv")
     episodes_before = _rows(tmp_path / "episodes.csv")
 
-    refused = _train_py(tmp_path, "resume=true", "total_frames=400", "seed=3", "agent.lr=0.01")
-    assert refused.returncode != 0
-    message = refused.stderr + refused.stdout
-    assert "seed (run: 0, now: 3)" in message and "agent.lr" in message and "Traceback" not in message
+    # train.py passes the same config and overrides (its usage errors: test_checkpoint_safety)
+    changed = ["resume=true", "total_frames=400", "seed=3", "agent.lr=0.01"]
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=changed)
+    with pytest.raises(UsageError, match=r"seed \(run: 0, now: 3\).*agent\.lr"):
+        train(cfg, tmp_path, overrides=changed)
     assert _digests(tmp_path) == before  # nothing in the run dir changed
 
     # without repeating the run's own overrides (env=toy, ...): the run's config, extended by 100 frames

@@ -112,8 +112,9 @@ def test_smoke_every_adaptation_on_toy(tmp_path, adaptation):
 
 
 def test_same_seed_same_evaluations(tmp_path):
-    a = train(_toy("always", "total_frames=150", "seed=3"), tmp_path / "a")
-    b = train(_toy("always", "total_frames=150", "seed=3"), tmp_path / "b")
+    fewer = "agent.updates_per_frame=0.25"  # the same comparison, cheaper
+    a = train(_toy("always", "total_frames=150", "seed=3", fewer), tmp_path / "a")
+    b = train(_toy("always", "total_frames=150", "seed=3", fewer), tmp_path / "b")
     ra, rb = _rows(tmp_path / "a" / "metrics.csv"), _rows(tmp_path / "b" / "metrics.csv")
     assert len(ra) == 3  # frames 0, 100, 150
     assert [r["eval/return"] for r in ra] == [r["eval/return"] for r in rb]
@@ -186,7 +187,8 @@ def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
 
     # a key added with "+" (as the robustness variants add env.config.effects): the run's own config holds it
     summary = train(
-        _toy("always", "total_frames=300", "checkpoint.every_frames=300", "+env.config.bias=[0.004,0,0]"),
+        _toy("always", "total_frames=300", "checkpoint.every_frames=300", "+env.config.bias=[0.004,0,0]",
+             "agent.updates_per_frame=0.25"),  # fmt: skip
         tmp_path,
     )
     # the default run logs to W&B: its logger keys must not break the re-evaluation (which logs nothing)
@@ -209,7 +211,8 @@ def test_scripted_cli_re_evaluates_a_run_checkpoint_exactly(tmp_path, capsys):
 def test_the_final_policy_is_measured_on_new_starts_with_its_binomial_spread(tmp_path, capsys):
     from torchrl_residual.diagnostics.scripted import main
 
-    overrides = ("total_frames=200", "checkpoint.every_frames=200", "eval.new_starts=7", "eval.new_seed=11")
+    overrides = ("total_frames=200", "checkpoint.every_frames=200", "eval.new_starts=7", "eval.new_seed=11",
+                 "agent.updates_per_frame=0.25")  # fmt: skip
     summary = train(_toy("always", *overrides), tmp_path)
     assert summary["new/episodes"] == 7 and summary["new/seed"] == 11
     p = summary["new/success_rate"]
@@ -228,7 +231,9 @@ if __name__ == "__main__":
 
 @pytest.mark.parametrize("adaptation", ["always", "variance", "distance", "time", "delayed"])
 def test_the_directional_learner_trains_under_every_adaptation(tmp_path, adaptation):
-    summary = train(_toy(adaptation, "agent=directional", "total_frames=100"), tmp_path)
+    # fewer refit steps than the default 200: the targets and the offset fit are what is checked
+    summary = train(_toy(adaptation, "agent=directional", "agent.updates_per_episode=20", "total_frames=100"),
+                    tmp_path)  # fmt: skip
     rows = _rows(tmp_path / "metrics.csv")
     assert summary["frames"] == 100 and summary["episodes"] >= 5  # 20-step episodes or shorter
     stored = float(rows[-1]["train/stored_targets"])  # the gated steps of the finished episodes

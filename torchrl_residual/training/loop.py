@@ -305,7 +305,6 @@ def train(
 
     def checkpoint_now() -> None:
         t_ckpt = time.perf_counter()
-        plot_learning_curves(history, run_dir / "learning_curves.png", title=exp_name)  # the curve so far
         state = {
             "learner": learner.state_dict(keep_replay=ck.keep_replay),
             "rng": rng_state(),

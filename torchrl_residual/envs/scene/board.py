@@ -120,7 +120,9 @@ def _configure_arena(arena: composer.Arena, config: SceneConfig) -> None:
     root.option.integrator = "implicitfast"
     root.option.cone = "pyramidal"
     root.option.noslip_iterations = 0
-    root.visual.quality.shadowsize = 4096
+    # the shadow map is most of a frame's cost on a software GL: at 1024 a frame takes a third to a half
+    # of 4096's time (31-47 against 92-94 ms, benchmarks/render.py) and looks the same at 320 x 240
+    root.visual.quality.shadowsize = 1024
     root.visual.headlight.ambient = (0.35, 0.35, 0.35)
     root.visual.headlight.diffuse = (0.5, 0.5, 0.5)
     root.visual.map.znear = 0.005
