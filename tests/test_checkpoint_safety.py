@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import hashlib
+import importlib.util
 import io
 import os
 import random
@@ -182,8 +183,11 @@ def test_an_earlier_format_checkpoint_converts_with_the_trusted_script_and_resum
     path.write_bytes(out.getvalue())
     with pytest.raises(ValueError, match="earlier format"):
         load_checkpoint(path)
-    converted = _run(ROOT / "docs" / "examples" / "convert_checkpoint.py", path)
-    assert converted.returncode == 0, converted.stderr[-3000:]
+    script_path = ROOT / "docs" / "examples" / "convert_checkpoint.py"
+    spec = importlib.util.spec_from_file_location("convert_checkpoint", script_path)
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    script.main([str(path)])  # as `python docs/examples/convert_checkpoint.py <path>` does
     assert (tmp_path / "checkpoint.pt.old").exists()
     summary = train(_cfg(*toy, "total_frames=300", "resume=true"), tmp_path, overrides=["total_frames=300"])
     assert summary["frames"] == 300 and summary["episodes"] > state["episodes"]

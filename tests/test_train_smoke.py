@@ -244,7 +244,8 @@ def test_the_directional_learner_trains_under_every_adaptation(tmp_path, adaptat
 def test_train_py_prints_the_run_dir_and_its_result(tmp_path):
     """train.py's last line: where the run is and what it reached, the numbers of its summary.json."""
     proc = _run_train_py(
-        tmp_path, *TOY, "total_frames=100", "eval.every_frames=100", "checkpoint.every_frames=0"
+        tmp_path, *TOY, "total_frames=100", "eval.every_frames=100", "checkpoint.every_frames=0",
+        "agent.updates_per_frame=0.25",
     )
     out, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, out[-3000:]
