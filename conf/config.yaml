@@ -42,6 +42,7 @@ eval:
   new_seed: 7000            # never a tuning seed: the starts measure, they are not looked at to tune
   video: true               # MP4 of the final policy on the first eval start
   batch: 10                 # episodes run at once (env=ubongo: a SerialEnv under the transforms; 1: one by one)
+  background: true          # env=ubongo on the CPU: evaluate in a worker process beside the training (false: here)
 
 checkpoint:
   every_frames: 2000        # atomic checkpoint.pt in the run dir; 0 disables

@@ -15,7 +15,9 @@ an interrupted study resumes where it stopped. ``--tasks`` runs every configurat
 family, in ``<out>/<agent>/<strategy>/env.task=<task>/seed<s>``. ``<out>/study.json`` records the study's
 arguments. Extra arguments are Hydra overrides for every run (``eval.every_frames=1000``). The per-run budget
 is ``--frames``; the nominal (``adaptation=nominal``) only evaluates. The runs of the first seed record the
-final policy's video (the report's snapshot strips).
+final policy's video (the report's snapshot strips). Each run evaluates in a worker process beside it
+(``eval.background=true``) only where a core is left for it (a cluster launcher, or ``--jobs`` at most half
+the cores); an ``eval.background=...`` override decides otherwise.
 """
 
 from __future__ import annotations
@@ -116,6 +118,13 @@ def _launch_multiruns(args: argparse.Namespace, settings: list[str | None]) -> N
                                         args.jobs, video)  # fmt: skip
 
 
+def _spare_core(args: argparse.Namespace) -> bool:
+    """Whether each run can have a core for its evaluation worker (``eval.background``): a launcher that
+    runs them elsewhere (submitit), or ``--jobs`` at most half this machine's cores. Two runs at a time on two
+    cores took 92 s with the workers against 82 s without (one run alone: 59 s against 80 s)."""
+    return args.launcher not in (None, "joblib") or 2 * args.jobs <= (os.cpu_count() or 1)
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
     parser = argparse.ArgumentParser(
         prog="python -m torchrl_residual.study", description=__doc__.splitlines()[0]
@@ -137,6 +146,8 @@ def main(argv: list[str] | None = None) -> list[Path]:
     parser.add_argument("overrides", nargs="*", help="Hydra overrides for every run")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    if not any(o.partition("=")[0].lstrip("+") == "eval.background" for o in args.overrides):
+        args.overrides.append(f"eval.background={str(_spare_core(args)).lower()}")
     record = {k: v for k, v in vars(args).items() if k != "out"}
     if args.tasks is not None:
         from torchrl_residual.envs.scene.tasks import TASKS

@@ -14,6 +14,8 @@ agent:
   fixed_alpha: true
   init_scale: 0.1           # the policy's initial std (before the tanh), as the directional learner's noise
   init_random_frames: 0     # the policy acts from the first frame (its mean starts at the zero residual)
+  updates_per_frame: 0.25   # one SAC update per 4 frames (1,500 a run): the success of one per frame, a
+                            # quarter of the learning time (docs/learners.md)
   target:
     reference: interest_goal
     lead: 5                 # d: steps between a set-point change and the error it answers | estimate

@@ -124,6 +124,8 @@ class EvalConfig:
     video: bool = True  # MP4 of the final policy on the first eval start
     # episodes run at once, a SerialEnv under the transforms (env=ubongo; 1: one after the other)
     batch: int = bounded(10, ge=1)
+    # env=ubongo on the CPU: the evaluations in a worker process beside the training (training.background)
+    background: bool = True
 
 
 @dataclass
@@ -309,6 +311,7 @@ class SACDirectionalConfig(SACConfig):
     fixed_alpha: bool = True
     init_scale: float = bounded(0.1, gt=1e-4)
     init_random_frames: int = bounded(0, ge=0)
+    updates_per_frame: float = bounded(0.25, gt=0.0)  # one SAC update per 4 frames (docs/learners.md)
     target: TargetConfig = field(default_factory=TargetConfig)
 
 

@@ -27,7 +27,15 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from .modules import TensorModule
 
-__all__ = ["EVAL_KEYS", "evaluate", "episode_limit", "zero_residual_policy", "episode_metrics", "new_starts"]
+__all__ = [
+    "EVAL_KEYS",
+    "evaluate",
+    "episode_limit",
+    "zero_residual_policy",
+    "episode_metrics",
+    "new_starts",
+    "new_start_metrics",
+]
 
 #: The metrics of one evaluation (averages over its episodes).
 EVAL_KEYS = ("eval/success_rate", "eval/steps_to_success", "eval/return")
@@ -75,7 +83,9 @@ def episode_metrics(rollout: TensorDictBase, limit: int) -> dict[str, float]:
         opened = (beta.reshape(-1) > 0).nonzero()
         out["gate_open_step"] = int(opened[0]) if opened.numel() else None
     final = rollout.get(("next", "interest_pose"), None)
-    if final is not None:  # the interest object's last pose in T [7], for failure analysis
+    if final is not None:  # the interest object's first position and last pose in T, for figures and failures
+        first = rollout.get("interest_pose").reshape(-1, final.shape[-1])  # [T, 7]
+        out["start_interest_position"] = first[0, :3].tolist()
         out["final_interest_pose"] = final.reshape(-1, final.shape[-1])[-1].tolist()
     return out
 
@@ -85,10 +95,14 @@ def new_starts(env: EnvBase, policy: Callable, episodes: int, seed: int) -> dict
     error ``sqrt(p (1 - p) / n)``, the episodes' count, their mean steps to success, and how the failures
     ended (``rim`` / ``stall``, :func:`~torchrl_residual.diagnostics.modes.failure_modes`, for envs that
     report the interest pose)."""
+    return new_start_metrics(evaluate(env, policy, episodes, seed), seed)
+
+
+def new_start_metrics(metrics: dict, seed: int) -> dict:
+    """:func:`new_starts`'s summary of an :func:`evaluate` result on the new starts of ``seed``."""
     from torchrl_residual.diagnostics.modes import failure_modes
 
-    metrics = evaluate(env, policy, episodes, seed)
-    p, n = metrics["eval/success_rate"], episodes
+    p, n = metrics["eval/success_rate"], len(metrics["episodes"])
     out = {"new/success_rate": p, "new/success_std": (p * (1.0 - p) / n) ** 0.5, "new/episodes": n,
            "new/seed": seed, "new/steps_to_success": metrics["eval/steps_to_success"]}  # fmt: skip
     if any("final_interest_pose" in e for e in metrics["episodes"]):

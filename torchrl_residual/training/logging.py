@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from .config import TrainConfig, to_dict
 
@@ -35,6 +36,7 @@ __all__ = [
     "write_video",
     "plot_promp",
     "RunMedia",
+    "EpisodeTracker",
 ]
 
 log = _pylogging.getLogger("torchrl_residual.training")
@@ -214,7 +216,6 @@ def plot_promp(nominal, start, cond_std: float, path: str | os.PathLike) -> Path
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import torch
 
     start = torch.as_tensor(start, dtype=nominal.promp.dtype).reshape(-1)
     conditioned = nominal.promp.condition(0.0, start, cond_std**2)
@@ -264,3 +265,46 @@ class RunMedia:
             import wandb
 
             run.log({name: wandb.Image(str(path))}, step=step)
+
+
+class EpisodeTracker:
+    """One row per finished training episode (the paper's own metric: the exploring policy's episodes):
+    its index, the frames so far, return, steps until it ended, success, the gate's mean beta, and whether a
+    physics blow-up ended it (``unstable``, 0 for envs without the flag)."""
+
+    def __init__(self, log: MetricsHistory):
+        self.log, self.beta_sum, self.steps = log, 0.0, 0  # the open episode's beta sum and length
+
+    def add(self, data, frames_before: int) -> list[dict]:
+        done = data["next", "done"].reshape(-1)  # [T]
+        beta = data["beta"].reshape(-1).float()  # [T]
+        unstable = data.get(("next", "unstable"), torch.zeros_like(done)).reshape(-1)  # [T]
+        rows, start = [], 0
+        for end in done.nonzero().reshape(-1).tolist():
+            self.beta_sum += float(beta[start : end + 1].sum())
+            self.steps += end + 1 - start
+            row = {
+                "episode": len(self.log.rows),
+                "frames": frames_before + end + 1,
+                "return": float(data["next", "episode_reward"][end]),
+                "steps": self.steps,
+                "success": float(data["next", "terminated"][end]),
+                "beta_mean": self.beta_sum / self.steps,
+                "unstable": float(unstable[end]),
+            }
+            if row["unstable"]:
+                log.warning(
+                    "episode %d ended in a physics blow-up at frame %d; training goes on",
+                    row["episode"],
+                    row["frames"],
+                )
+            self.log.append(row)
+            rows.append(row)
+            self.beta_sum, self.steps, start = 0.0, 0, end + 1
+        self.beta_sum += float(beta[start:].sum())
+        self.steps += done.numel() - start
+        return rows
+
+    def success_rate(self, last: int) -> float | None:
+        recent = self.log.rows[-last:]
+        return sum(r["success"] for r in recent) / len(recent) if recent else None

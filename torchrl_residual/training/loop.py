@@ -23,6 +23,7 @@ from torchrl.collectors import Collector
 from torchrl.record import PixelRenderTransform, VideoRecorder
 from tqdm.auto import tqdm
 
+from .background import make_evaluations
 from .checkpoint import (
     CHECKPOINT_NAME,
     ResetRandomState,
@@ -36,9 +37,17 @@ from .checkpoint import (
 from .config import TrainConfig, to_dict
 from .devices import on_device
 from .envs import NominalModel, fit_nominal, make_training_env
-from .evaluation import EVAL_KEYS, evaluate, new_starts, zero_residual_policy
+from .evaluation import EVAL_KEYS, evaluate, new_start_metrics, zero_residual_policy
 from .learners import make_learner
-from .logging import MetricsHistory, RunMedia, make_logger, plot_learning_curves, plot_promp, write_summary
+from .logging import (
+    EpisodeTracker,
+    MetricsHistory,
+    RunMedia,
+    make_logger,
+    plot_learning_curves,
+    plot_promp,
+    write_summary,
+)
 from .resume import override_keys, resumed_config
 from .validation import validate_config
 
@@ -57,49 +66,6 @@ def _log(logger, metrics: dict[str, float], step: int) -> None:
     if logger is not None:
         for key, value in metrics.items():
             logger.log_scalar(key, float(value), step=step)
-
-
-class _EpisodeTracker:
-    """One row per finished training episode (the paper's own metric: the exploring policy's episodes):
-    its index, the frames so far, return, steps until it ended, success, the gate's mean beta, and whether a
-    physics blow-up ended it (``unstable``, 0 for envs without the flag)."""
-
-    def __init__(self, log: MetricsHistory):
-        self.log, self.beta_sum, self.steps = log, 0.0, 0  # the open episode's beta sum and length
-
-    def add(self, data, frames_before: int) -> list[dict]:
-        done = data["next", "done"].reshape(-1)  # [T]
-        beta = data["beta"].reshape(-1).float()  # [T]
-        unstable = data.get(("next", "unstable"), torch.zeros_like(done)).reshape(-1)  # [T]
-        rows, start = [], 0
-        for end in done.nonzero().reshape(-1).tolist():
-            self.beta_sum += float(beta[start : end + 1].sum())
-            self.steps += end + 1 - start
-            row = {
-                "episode": len(self.log.rows),
-                "frames": frames_before + end + 1,
-                "return": float(data["next", "episode_reward"][end]),
-                "steps": self.steps,
-                "success": float(data["next", "terminated"][end]),
-                "beta_mean": self.beta_sum / self.steps,
-                "unstable": float(unstable[end]),
-            }
-            if row["unstable"]:
-                log.warning(
-                    "episode %d ended in a physics blow-up at frame %d; training goes on",
-                    row["episode"],
-                    row["frames"],
-                )
-            self.log.append(row)
-            rows.append(row)
-            self.beta_sum, self.steps, start = 0.0, 0, end + 1
-        self.beta_sum += float(beta[start:].sum())
-        self.steps += done.numel() - start
-        return rows
-
-    def success_rate(self, last: int) -> float | None:
-        recent = self.log.rows[-last:]
-        return sum(r["success"] for r in recent) / len(recent) if recent else None
 
 
 #: What must be finite in a collected batch before a learner sees it.
@@ -156,19 +122,23 @@ def _median_open_step(episodes: list[dict]) -> float | None:
 PHASES = ("build", "collect", "learn", "eval", "checkpoint", "figures", "video", "new_starts")
 
 
-def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dict, nominal, policy, eval_env,
+def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dict, nominal, policy, evals,
             extra: dict, media: RunMedia, seconds: collections.Counter) -> dict:  # fmt: skip
-    """The run's figures, video and ``summary.json``; figures and video also go to the logger's run.
-    ``seconds`` (wall seconds per phase so far) gets the finish's own phases."""
-    step = int(extra["frames"])
+    """The run's new starts, figures, video and ``summary.json``; figures and video also go to the logger's
+    run. ``seconds`` (wall seconds per phase so far) gets the finish's own phases. The new starts go to
+    ``evals`` first, so that a background worker runs them while this process draws and renders."""
+    step, ev = int(extra["frames"]), cfg.eval
+    t = time.perf_counter()
+    if ev.new_starts:
+        evals.submit(policy, ev.new_starts, ev.new_seed, tag="new")
+    seconds["new_starts"] += time.perf_counter() - t
     t = time.perf_counter()
     curves = plot_learning_curves(
         history, run_dir / "learning_curves.png", title=f"{cfg.adaptation.name}, seed {cfg.seed}"
     )
     media.log_image("learning_curves", curves, step)
     if nominal is not None:  # the ProMP (env=custom has its own nominal)
-        eval_env.set_seed(cfg.eval.seed)
-        start = eval_env.reset()["interest_pose"][..., :3].reshape(-1, 3)[0]  # the first eval start [3]
+        start = final["episodes"][0]["start_interest_position"]  # the first eval start [3]
         try:
             media.log_image(
                 "promp", plot_promp(nominal, start, cfg.residual.cond_std, run_dir / "promp.png"), step
@@ -184,8 +154,7 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
         video = None
     seconds["video"] += time.perf_counter() - t
     t = time.perf_counter()
-    ev = cfg.eval
-    new = new_starts(eval_env, policy, ev.new_starts, ev.new_seed) if ev.new_starts else {}
+    new = new_start_metrics(evals.wait()[-1][1], ev.new_seed) if ev.new_starts else {}
     seconds["new_starts"] += time.perf_counter() - t
     summary = {
         **{k: final[k] for k in EVAL_KEYS},
@@ -201,6 +170,7 @@ def _finish(cfg: TrainConfig, run_dir: Path, history: MetricsHistory, final: dic
         "basis_scores": None if nominal is None else nominal.basis_scores,
         "video": None if video is None else video.name,
         **{f"time/{phase}_s": seconds[phase] for phase in PHASES},
+        "time/eval_background_s": evals.worker_seconds,  # the evaluation worker's own (0: in this process)
         "config": to_dict(cfg),
     }
     write_summary(run_dir / "summary.json", summary)
@@ -245,7 +215,6 @@ def train(
     env = make_training_env(cfg, nominal, seed=cfg.seed)
     reset_state = ResetRandomState()  # the env's random state before its last reset, for checkpoints
     env.append_transform(reset_state)
-    eval_env = make_training_env(cfg, nominal, seed=ev.seed, batch=_eval_batch(cfg))
     history = MetricsHistory(run_dir / "metrics.csv")
     episode_log = MetricsHistory(run_dir / "episodes.csv")
     exp_name = f"{cfg.adaptation.name}_seed{cfg.seed}"
@@ -253,17 +222,19 @@ def train(
 
     if not cfg.adaptation.learn:  # the nominal: the same evaluation, no learning
         logger = make_logger(cfg, run_dir, exp_name)
-        policy = zero_residual_policy(eval_env)
-        final = evaluate(eval_env, policy, ev.episodes, ev.seed)
+        evals = make_evaluations(cfg, nominal, None, batch=_eval_batch(cfg))  # in this process
+        policy = zero_residual_policy(evals.env)
+        evals.submit(policy, ev.episodes, ev.seed)
+        final = evals.wait()[0][1]
         history.append({"frames": 0, "episodes": 0, **{k: final[k] for k in EVAL_KEYS}})
         _log(logger, {k: final[k] for k in EVAL_KEYS}, 0)
         env.close(raise_if_closed=False)
         extra = {"frames": 0, "episodes": 0, "wall_clock_s": time.perf_counter() - t_start}
         seconds["eval"] = extra["wall_clock_s"] - seconds["build"]
         summary = _finish(
-            cfg, run_dir, history, final, nominal, policy, eval_env, extra, RunMedia(run_dir, logger), seconds
+            cfg, run_dir, history, final, nominal, policy, evals, extra, RunMedia(run_dir, logger), seconds
         )
-        eval_env.close(raise_if_closed=False)
+        evals.close()
         return summary
 
     # ---- learner; resume if asked
@@ -290,20 +261,43 @@ def train(
     logger = make_logger(cfg, run_dir, exp_name, run_id=logger_id)
     if logger_id is None and logger is not None and hasattr(logger, "experiment"):
         logger_id = getattr(logger.experiment, "id", None)
+    # the fixed-start evaluations: in this process, or in a worker beside it (training.background)
+    evals = make_evaluations(cfg, nominal, deterministic, batch=_eval_batch(cfg))
     seconds["build"] += time.perf_counter() - t_build
     last_train: dict[str, float] = {}
+    deferred: list[tuple[dict, int]] = []  # the training's logs after an evaluation whose result is pending
+    final, last_eval = None, None  # the last evaluation's result and the frames it was submitted at
 
-    def evaluate_now() -> dict:
+    def evaluate_now() -> None:
+        nonlocal last_eval
         t_eval = time.perf_counter()
-        metrics = evaluate(eval_env, deterministic, ev.episodes, ev.seed)
+        evals.submit(deterministic, ev.episodes, ev.seed, tag=(frames, episodes, dict(last_train)))
+        last_eval = frames
         seconds["eval"] += time.perf_counter() - t_eval
-        history.append(
-            {"frames": frames, "episodes": episodes, **{k: metrics[k] for k in EVAL_KEYS}, **last_train}
-        )
-        _log(logger, {k: metrics[k] for k in EVAL_KEYS}, frames)
-        return metrics
+
+    def record_evaluations(block: bool = False) -> None:
+        """The finished evaluations into metrics.csv and the logger, in order, then the logs they held."""
+        nonlocal final
+        t_eval = time.perf_counter()
+        for (at, episodes_at, train_at), metrics in evals.wait() if block else evals.ready():
+            history.append({"frames": at, "episodes": episodes_at, **{k: metrics[k] for k in EVAL_KEYS},
+                            **train_at})  # fmt: skip
+            _log(logger, {k: metrics[k] for k in EVAL_KEYS}, at)
+            final = metrics
+        seconds["eval"] += time.perf_counter() - t_eval
+        if not evals.pending:
+            for metrics, step in deferred:
+                _log(logger, metrics, step)
+            deferred.clear()
+
+    def log_training(metrics: dict, step: int) -> None:  # after the pending evaluations' (steps only grow)
+        if evals.pending:
+            deferred.append((metrics, step))
+        else:
+            _log(logger, metrics, step)
 
     def checkpoint_now() -> None:
+        record_evaluations(block=True)  # the history a resumed run continues
         t_ckpt = time.perf_counter()
         state = {
             "learner": learner.state_dict(keep_replay=ck.keep_replay),
@@ -321,12 +315,11 @@ def train(
         save_checkpoint(ckpt_path, state)
         seconds["checkpoint"] += time.perf_counter() - t_ckpt
 
-    final = None
     if frames >= next_eval:
-        final = evaluate_now()
+        evaluate_now()
         next_eval = frames + ev.every_frames
     remaining = total - frames
-    tracker = _EpisodeTracker(episode_log)
+    tracker = EpisodeTracker(episode_log)
     pbar = tqdm(total=total, initial=frames, disable=not cfg.progress, unit="frame", dynamic_ncols=True)
 
     # ---- loop: collect, learn, log, evaluate, checkpoint
@@ -359,10 +352,11 @@ def train(
                 train_metrics["train/success"] = float(np.mean([r["success"] for r in finished]))
                 train_metrics["train/unstable_episodes"] = sum(r["unstable"] for r in episode_log.rows)
             last_train.update(train_metrics)
-            _log(logger, train_metrics, frames)
+            record_evaluations()
+            log_training(train_metrics, frames)
 
             if frames >= next_eval or frames >= total:
-                final = evaluate_now()
+                evaluate_now()
                 next_eval = frames + ev.every_frames
             if frames >= next_ckpt:
                 next_ckpt = frames + ck.every_frames
@@ -373,15 +367,16 @@ def train(
                 pbar.set_postfix(
                     reward=f"{np.mean([r['return'] for r in recent]):.1f}",
                     success=f"{tracker.success_rate(10):.2f}",
-                    eval=f"{history.rows[-1]['eval/success_rate']:.2f}",
+                    eval=f"{history.rows[-1]['eval/success_rate']:.2f}" if history.rows else "-",
                 )
             t_collect = time.perf_counter()
             if frames >= total:
                 break
         collector.shutdown()
     pbar.close()
-    if final is None or history.rows[-1]["frames"] != frames:
-        final = evaluate_now()
+    if last_eval != frames:
+        evaluate_now()
+    record_evaluations(block=True)
     if ck.every_frames:
         checkpoint_now()
     extra = {
@@ -399,9 +394,9 @@ def train(
     estimates = ("train/response_", "train/lead", "train/offset_")
     extra.update({k: v for k, v in last_train.items() if k.startswith(estimates)})
     media = RunMedia(run_dir, logger)
-    summary = _finish(cfg, run_dir, history, final, nominal, deterministic, eval_env, extra, media, seconds)
+    summary = _finish(cfg, run_dir, history, final, nominal, deterministic, evals, extra, media, seconds)
     if logger is not None and hasattr(logger, "experiment") and hasattr(logger.experiment, "finish"):
         logger.experiment.finish()
-    eval_env.close(raise_if_closed=False)
+    evals.close()
     env.close(raise_if_closed=False)
     return summary
