@@ -6,9 +6,12 @@ from the current actor and the two target critics (no grad), both critic losses,
 detached critics, the alpha loss, one backward, one Adam step, Polyak
 averaging of the target critics. They are timed in the same process, interleaved, on the same batch.
 The TorchRL update is also timed on every other available device (``--devices``, default: the CPU and
-each of CUDA and MPS that this machine has); the plain version runs on the CPU.
+each of CUDA and MPS that this machine has), and with its loss's forward compiled (``agent.compile=true``,
+on the CPU; the seconds of compiling printed first; ``--no-compile`` skips it); the plain version runs on
+the CPU.
 
     .venv/bin/python benchmarks/sac_update.py [--obs 7] [--updates 200] [--repeats 5] [--devices cpu cuda]
+        [--no-compile]
 """
 
 from __future__ import annotations
@@ -133,6 +136,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--devices", nargs="+", default=None, help="default: every available device")
+    parser.add_argument("--no-compile", action="store_true", help="skip the compiled loss (agent.compile)")
     args = parser.parse_args()
     devices = args.devices or available_devices()
     for name in devices:
@@ -158,6 +162,13 @@ def main() -> None:
         device = torch.device(name)
         agent, batch = SACLearner(config, args.obs, spec, device=device), td.to(device)
         fns[f"torchrl SACLoss ({name})"] = (lambda a=agent, b=batch: a.update(b)), device
+    if not args.no_compile:  # the loss's forward through torch.compile (agent.compile=true), on the CPU
+        agent = SACLearner(SACConfig(buffer_size=config.buffer_size, compile=True), args.obs, spec)
+        t = time.perf_counter()
+        for _ in range(3):  # the first calls compile (and recompile once)
+            agent.update(td)
+        print(f"compiling the loss: {time.perf_counter() - t:.1f} s (the first 3 updates)")
+        fns["torchrl SACLoss compiled (cpu)"] = (lambda a=agent: a.update(td)), torch.device("cpu")
     plain = PlainSAC(args.obs, args.act)
     fns["plain pytorch (cpu)"] = (lambda: plain.update(*plain_args)), torch.device("cpu")
     for fn, device in fns.values():  # warm-up
@@ -175,7 +186,7 @@ def main() -> None:
     for name, ts in times.items():
         med = statistics.median(ts)
         print(
-            f"  {name:28s} {1e3 * med:6.2f} ms  (min {1e3 * min(ts):.2f}, max {1e3 * max(ts):.2f})  "
+            f"  {name:32s} {1e3 * med:6.2f} ms  (min {1e3 * min(ts):.2f}, max {1e3 * max(ts):.2f})  "
             f"ratio to plain {med / base:.2f}"
         )
 

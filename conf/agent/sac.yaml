@@ -13,3 +13,4 @@ updates_per_frame: 1.0
 init_scale: 1.0             # initial policy std (before the tanh)
 init_weight: 1.0e-3         # last actor layer ~ U(-w, w), zero bias: initial residual mean ~ 0
 target_entropy: auto        # auto = -6 (minus the action dimension) or a number
+compile: false              # torch.compile the SACLoss forward (18-53 s once, then an update in ~0.6 of the time)

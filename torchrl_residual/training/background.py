@@ -26,6 +26,7 @@ import io
 import multiprocessing
 import time
 import traceback
+import weakref
 from typing import Any
 
 import torch
@@ -88,7 +89,10 @@ def _serve(conn, cfg: dict, nominal, module: torch.nn.Module, batch: int | None)
         return
     conn.send(("ready", None))
     while True:
-        request = conn.recv()
+        try:
+            request = conn.recv()
+        except EOFError:  # the training process is gone
+            break
         if request is None:
             break
         weights, episodes, seed = request
@@ -100,6 +104,20 @@ def _serve(conn, cfg: dict, nominal, module: torch.nn.Module, batch: int | None)
         except BaseException:
             conn.send(("error", traceback.format_exc()))
     env.close(raise_if_closed=False)
+    conn.close()
+
+
+def _stop(process, conn) -> None:
+    """Ask the worker to finish, then end it if it does not."""
+    if process.is_alive():
+        try:
+            conn.send(None)
+        except (BrokenPipeError, OSError):
+            pass
+        process.join(timeout=10)
+    if process.is_alive():
+        process.terminate()
+        process.join(timeout=5)
     conn.close()
 
 
@@ -128,6 +146,8 @@ class BackgroundEvaluations:
         )  # fmt: skip
         self._process.start()
         child.close()
+        # a run that raises leaves no worker behind once this object is gone (close() does it at the end)
+        self._finalizer = weakref.finalize(self, _stop, self._process, self._conn)
         self._started = False
         self._tags: collections.deque = collections.deque()
         self.worker_seconds = 0.0  # seconds the worker spent evaluating
@@ -175,16 +195,7 @@ class BackgroundEvaluations:
         return out
 
     def close(self) -> None:
-        if self._process.is_alive():
-            try:
-                self._conn.send(None)
-            except (BrokenPipeError, OSError):
-                pass
-            self._process.join(timeout=10)
-        if self._process.is_alive():
-            self._process.terminate()
-            self._process.join(timeout=5)
-        self._conn.close()
+        self._finalizer()  # runs _stop once, here or when the object goes
 
 
 def make_evaluations(cfg, nominal, policy: torch.nn.Module | None, batch: int | None):

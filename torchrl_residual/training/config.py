@@ -228,6 +228,9 @@ class SACConfig:
     init_scale: float = bounded(1.0, gt=1e-4)  # the initial policy std before the tanh
     init_weight: float = bounded(1e-3, ge=0.0)  # last actor layer ~ U(-w, w), zero bias: mean ~ 0
     target_entropy: Any = "auto"  # "auto" = minus the action dimension, or a number
+    # torch.compile the SACLoss forward: 18-53 s of compiling at the first updates, then a CPU update in about
+    # 0.6 of the time; its random draws are not eager PyTorch's, so a run is another draw (training/sac.py)
+    compile: bool = False
 
     def check(self) -> list[tuple[str, str]]:
         errors = []

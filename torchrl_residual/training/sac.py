@@ -124,6 +124,12 @@ class SACLearner:
     are collected, makes ``cfg.updates_per_frame`` SAC updates per new frame: losses, one backward of their
     sum (they depend on disjoint parameters), one Adam step, the Polyak update of the target critics.
 
+    ``cfg.compile`` runs the loss's forward through ``torch.compile`` (``benchmarks/sac_update.py``: on one
+    CPU thread an update in 5.2 ms against 9.0 eager, 1.13 times the plain PyTorch update; compiling takes
+    18-53 s at the first updates). The losses are eager PyTorch's to float rounding with TorchInductor's
+    ``fallback_random`` (``tests/test_sac_compile.py``); without it the compiled graph draws its own random
+    numbers, so a compiled run is another draw of the same seed.
+
     Args:
         cfg: the SAC config.
         obs_dim: the width of the agent's ``observation``.
@@ -151,6 +157,8 @@ class SACLearner:
         self.init_random_frames = cfg.init_random_frames
         self.loss, self.target_updater = make_loss(cfg, self.actor, self.qvalue)
         self.loss.to(self.device)  # log alpha and the target entropy; the networks are there already
+        # the same loss module, its forward compiled by TorchInductor (the parameters are the module's)
+        self._loss_forward = torch.compile(self.loss) if cfg.compile else self.loss
         # foreach: the multi-tensor Adam, the same update (bit for bit) with less per-step overhead on the CPU
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr, foreach=True)
         self.replay = make_replay_buffer(cfg.batch_size, cfg.buffer_size, device=self.device)
@@ -162,7 +170,7 @@ class SACLearner:
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One SAC update on a replay batch; returns the detached losses, ``alpha`` and ``entropy``."""
-        out = self.loss(batch)
+        out = self._loss_forward(batch)
         total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
         extra = self.actor_loss_extra()
         if extra is not None:
