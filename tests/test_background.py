@@ -90,13 +90,13 @@ def test_a_run_logs_the_same_with_its_evaluations_in_a_worker(tmp_path):
     runs = {}
     for background in ("true", "false"):
         run = tmp_path / background
-        cfg = _cfg("logger=csv", "total_frames=200", "eval.every_frames=100", "eval.episodes=2",
-                   "eval.batch=2", "eval.new_starts=2", "eval.video=false", "checkpoint.every_frames=100",
+        cfg = _cfg("logger=csv", "total_frames=100", "eval.every_frames=50", "eval.episodes=2",
+                   "eval.batch=2", "eval.new_starts=2", "eval.video=false", "checkpoint.every_frames=50",
                    "agent.updates_per_frame=0.1", f"eval.background={background}")  # fmt: skip
         runs[background] = (run, train(cfg, run))
     (a, sa), (b, sb) = runs["true"], runs["false"]
     assert _rows(a / "metrics.csv") == _rows(b / "metrics.csv")
-    assert [r["frames"] for r in _rows(a / "metrics.csv")] == ["0", "100", "200"]
+    assert [r["frames"] for r in _rows(a / "metrics.csv")] == ["0", "50", "100"]
     scalars = sorted(p.relative_to(b) for p in (b / "logs").rglob("*.csv"))
     assert scalars and scalars == sorted(p.relative_to(a) for p in (a / "logs").rglob("*.csv"))
     for path in scalars:  # every logged scalar at the same steps, in the same order

@@ -38,6 +38,7 @@ def test_the_final_policy_video_and_figures_reach_the_run_dir_and_the_wandb_run(
                 "eval.every_frames=100",
                 "checkpoint.every_frames=0",
                 "eval.new_starts=0",
+                "eval.background=false",  # the media are checked here, the worker in test_background.py
                 "agent=directional",
                 "agent.updates_per_episode=20",  # the media are checked, not the learning
                 "env.video.height=48",

@@ -72,7 +72,8 @@ def test_a_physics_blow_up_ends_its_episode_is_counted_and_training_goes_on(tmp_
     monkeypatch.setattr(UbongoInsertion, "after_step", blow_up_at_step_30)
     overrides = ["logger=none", "progress=false", "total_frames=150", "eval.episodes=1", "eval.video=false",
                  "eval.every_frames=150", "checkpoint.every_frames=0", "agent=directional",
-                 "agent.updates_per_episode=20", "eval.new_starts=0"]  # fmt: skip
+                 "agent.updates_per_episode=20", "eval.new_starts=0",
+                 "eval.background=false"]  # the patch is this process's  # fmt: skip
     summary = train(_cfg(*overrides), tmp_path)
     assert summary["frames"] == 150  # training went on after each blow-up
     with open(tmp_path / "episodes.csv") as f:
