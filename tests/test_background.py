@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import multiprocessing
 from pathlib import Path
 
 import pytest
@@ -69,7 +70,7 @@ def test_a_worker_error_is_raised_with_its_traceback(setup):
         there.close()
 
 
-def test_make_evaluations_keeps_what_cannot_go_to_a_worker_here(setup):
+def test_make_evaluations_keeps_what_cannot_go_to_a_worker_here(setup, monkeypatch):
     cfg, nominal, policy = setup
     for evals in (
         make_evaluations(_cfg("env=toy"), fit_nominal(_cfg("env=toy")), policy, batch=None),  # the toy
@@ -78,6 +79,11 @@ def test_make_evaluations_keeps_what_cannot_go_to_a_worker_here(setup):
     ):
         assert isinstance(evals, Evaluations)
         evals.close()
+    # a job in a joblib (loky) worker, as Hydra's joblib launcher runs it: a spawned child could not start
+    monkeypatch.setattr(multiprocessing, "get_start_method", lambda allow_none=False: "loky")
+    evals = make_evaluations(cfg, nominal, policy, batch=None)
+    assert isinstance(evals, Evaluations)
+    evals.close()
 
 
 def _rows(path: Path) -> list[dict]:

@@ -198,14 +198,23 @@ class BackgroundEvaluations:
         self._finalizer()  # runs _stop once, here or when the object goes
 
 
+def _can_spawn() -> bool:
+    """Whether this process can start a spawned worker: not a daemonic process (a pool's worker), and under
+    one of Python's own start methods (a joblib/loky worker, as Hydra's joblib launcher runs a job in, sets
+    its own, which a spawned child cannot take up)."""
+    process = multiprocessing.current_process()
+    method = multiprocessing.get_start_method(allow_none=True)
+    return not process.daemon and method in (None, "fork", "spawn", "forkserver")
+
+
 def make_evaluations(cfg, nominal, policy: torch.nn.Module | None, batch: int | None):
     """:class:`BackgroundEvaluations` of ``policy`` where ``cfg.eval.background`` holds and the run can use it
-    (the MuJoCo env, the policy on the CPU), else :class:`Evaluations` in this process (``policy=None``:
-    always; the eval env's seed is ``cfg.eval.seed``, its batch ``batch``)."""
+    (the MuJoCo env, the policy on the CPU, a process that may spawn one), else :class:`Evaluations` in this
+    process (``policy=None``: always; the eval env's seed is ``cfg.eval.seed``, its batch ``batch``)."""
     from .config import to_dict
     from .envs import make_training_env
 
     background = cfg.eval.background and cfg.env.name == "ubongo" and torch.device(cfg.device).type == "cpu"
-    if policy is not None and background:
+    if policy is not None and background and _can_spawn():
         return BackgroundEvaluations(to_dict(cfg), nominal, policy, batch)
     return Evaluations(make_training_env(cfg, nominal, seed=cfg.eval.seed, batch=batch))
