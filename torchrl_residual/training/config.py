@@ -294,7 +294,7 @@ class DirectionalConfig:
     name: str = "directional"
     hidden: list[int] = _widths(128, 128)
     lr: float = bounded(1e-3, gt=0.0)  # Adam
-    updates_per_episode: int = bounded(200, ge=1)
+    updates_per_episode: int = bounded(50, ge=1)  # Adam steps after each episode (docs/learners.md)
     batch_size: int = bounded(256, ge=1)
     noise: float = bounded(0.1, ge=0.0)  # std of the exploration noise on the residual in [-1, 1]
     average: float = bounded(0.3, gt=0.0, le=1.0)  # the evaluated policy's step towards the refit one
