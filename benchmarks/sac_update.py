@@ -17,6 +17,7 @@ the CPU.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import statistics
 import time
@@ -163,7 +164,7 @@ def main() -> None:
         agent, batch = SACLearner(config, args.obs, spec, device=device), td.to(device)
         fns[f"torchrl SACLoss ({name})"] = (lambda a=agent, b=batch: a.update(b)), device
     if not args.no_compile:  # the loss's forward through torch.compile (agent.compile=true), on the CPU
-        agent = SACLearner(SACConfig(buffer_size=config.buffer_size, compile=True), args.obs, spec)
+        agent = SACLearner(dataclasses.replace(config, compile=True), args.obs, spec)
         t = time.perf_counter()
         for _ in range(3):  # the first calls compile (and recompile once)
             agent.update(td)

@@ -5,7 +5,7 @@ agent:
   name: directional
   hidden: [128, 128]
   lr: 1.0e-3                # Adam
-  updates_per_episode: 50    # Adam steps after each episode (200 before: the same success, four times the time)
+  updates_per_episode: 50    # Adam steps after each episode (200 before: docs/learners.md)
   batch_size: 256
   noise: 0.1                # std of the exploration noise on the residual in [-1, 1]
   average: 0.3              # the evaluated policy's weights move this far towards each refit

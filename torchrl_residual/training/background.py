@@ -77,7 +77,6 @@ def _weights(policy: torch.nn.Module) -> bytes:
 def _serve(conn, cfg: dict, nominal, module: torch.nn.Module, batch: int | None) -> None:
     """The worker: build the eval env, then answer ``(weights, episodes, seed)`` requests until ``None``."""
     try:
-        from .config import TrainConfig  # noqa: F401  (the schema validate_config needs)
         from .envs import make_training_env
         from .validation import validate_config
 
@@ -87,7 +86,6 @@ def _serve(conn, cfg: dict, nominal, module: torch.nn.Module, batch: int | None)
     except BaseException:  # the error goes to the training process, which raises it
         conn.send(("error", traceback.format_exc()))
         return
-    conn.send(("ready", None))
     while True:
         try:
             request = conn.recv()
@@ -148,7 +146,6 @@ class BackgroundEvaluations:
         child.close()
         # a run that raises leaves no worker behind once this object is gone (close() does it at the end)
         self._finalizer = weakref.finalize(self, _stop, self._process, self._conn)
-        self._started = False
         self._tags: collections.deque = collections.deque()
         self.worker_seconds = 0.0  # seconds the worker spent evaluating
 
@@ -160,7 +157,8 @@ class BackgroundEvaluations:
     def pending(self) -> int:
         return len(self._tags)
 
-    def _receive(self) -> tuple[str, Any]:
+    def _receive(self) -> tuple[dict, float]:
+        """The next answer: a result and the worker's seconds for it (a worker's error raised here)."""
         try:
             kind, payload = self._conn.recv()
         except EOFError:
@@ -169,30 +167,21 @@ class BackgroundEvaluations:
             ) from None
         if kind == "error":
             raise RuntimeError(f"the evaluation worker failed:\n{payload}")
-        return kind, payload
+        return payload
 
-    def _next(self, block: bool) -> tuple[Any, dict] | None:
+    def _drain(self, block: bool) -> list[tuple[Any, dict]]:
+        out = []
         while self._tags and (block or self._conn.poll()):
-            kind, payload = self._receive()
-            if kind == "ready":
-                self._started = True
-                continue
-            result, seconds = payload
+            result, seconds = self._receive()
             self.worker_seconds += seconds
-            return self._tags.popleft(), result
-        return None
+            out.append((self._tags.popleft(), result))
+        return out
 
     def ready(self) -> list[tuple[Any, dict]]:
-        out = []
-        while (item := self._next(block=False)) is not None:
-            out.append(item)
-        return out
+        return self._drain(block=False)
 
     def wait(self) -> list[tuple[Any, dict]]:
-        out = []
-        while (item := self._next(block=True)) is not None:
-            out.append(item)
-        return out
+        return self._drain(block=True)
 
     def close(self) -> None:
         self._finalizer()  # runs _stop once, here or when the object goes
