@@ -334,7 +334,8 @@ def test_sac_directional_config_extends_the_papers_sac():
     cfg = validate_config(_cfg("agent=sac_directional"))
     assert cfg.agent.gamma == 0.99 and cfg.agent.tau == 0.005 and cfg.agent.hidden == [128, 128]
     assert cfg.agent.weight == 1000.0 and cfg.agent.lr == 1e-3 and cfg.agent.fixed_alpha
-    assert cfg.agent.target.lead == 5 and math.isclose(cfg.agent.target.gain, 1.0)
+    assert cfg.agent.target.lead == "estimate" and cfg.agent.target.response == "estimate"  # self-calibrated
+    assert math.isclose(cfg.agent.target.gain, 1.0)
     assert cfg.residual.obs_position_scale == [0.002, 0.002, 0.01]  # the lateral axes in 2 mm units
     with pytest.raises(ValueError, match=r"^agent\.weight:"):
         validate_config(_cfg("agent=sac_directional", "agent.weight=-1"))

@@ -108,7 +108,9 @@ def test_fast_smoke_nominal_evaluates_without_learning(tmp_path):
 def test_smoke_every_adaptation_on_toy(tmp_path, adaptation):
     summary = train(_toy(adaptation, "total_frames=150"), tmp_path)
     on_disk, rows = _check_outputs(tmp_path, summary, 150)
-    assert on_disk["updates"] == 100  # one per frame from the batch that fills the replay's first batch (100)
+    # the default's one update per four frames, from the batch that fills the replay's first batch (100):
+    # round(50 x 0.25) = 12 for each of the two batches of 50 frames
+    assert on_disk["updates"] == 2 * 12
 
 
 def test_same_seed_same_evaluations(tmp_path):
@@ -154,9 +156,9 @@ def test_resume_after_sigkill(tmp_path):
     frames = [int(float(r["frames"])) for r in rows]
     assert frames == sorted(frames) and frames[0] == 0 and frames[-1] == 1000
     assert len(set(frames)) == len(frames)  # the history continued, no point repeated
-    # no random frames: one update per frame from the collected batch (50) that fills a replay batch (100),
-    # across the restart
-    assert summary["updates"] == 950
+    # no random frames: round(50 x 0.25) = 12 updates per collected batch of 50 frames from the one that
+    # fills a replay batch (100), across the restart: 19 batches
+    assert summary["updates"] == 19 * 12
 
 
 @pytest.mark.slow
@@ -231,9 +233,11 @@ if __name__ == "__main__":
 
 @pytest.mark.parametrize("adaptation", ["always", "variance", "distance", "time", "delayed"])
 def test_the_directional_learner_trains_under_every_adaptation(tmp_path, adaptation):
-    # fewer refit steps than the default 200: the targets and the offset fit are what is checked
-    summary = train(_toy(adaptation, "agent=directional", "agent.updates_per_episode=20", "total_frames=100"),
-                    tmp_path)  # fmt: skip
+    # fewer refit steps than the default 50: the targets and the offset fit are what is checked; the toy's
+    # known response (75 % two steps after a step): an estimate waits for 100 gated steps (5 episodes)
+    known = ("agent.target.lead=2", "agent.target.response=[0.75,0.75,0.75,0.75,0.75,0.75]")
+    summary = train(_toy(adaptation, "agent=directional", "agent.updates_per_episode=20", "total_frames=100",
+                         *known), tmp_path)  # fmt: skip
     rows = _rows(tmp_path / "metrics.csv")
     assert summary["frames"] == 100 and summary["episodes"] >= 5  # 20-step episodes or shorter
     stored = float(rows[-1]["train/stored_targets"])  # the gated steps of the finished episodes

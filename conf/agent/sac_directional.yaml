@@ -18,9 +18,9 @@ agent:
                             # quarter of the learning time (docs/learners.md)
   target:
     reference: interest_goal
-    lead: 5                 # d: steps between a set-point change and the error it answers | estimate
+    lead: estimate          # d: steps between a set-point change and the error it answers | an integer
     gain: 1.0
-    response: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17]  # r(d) per axis: the step response | estimate (training/response.py)
+    response: estimate      # r(d) per axis, fitted to the learner's episodes (training/response.py) | 6 numbers
     max_gain: 10.0          # G = L / r(d) at most this per axis
     keep_episodes: 60
     interest_offset: from_reward  # fit the interest object's unobserved offset (a grasp error) to the rewards | none

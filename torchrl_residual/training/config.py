@@ -254,15 +254,17 @@ class TargetConfig:
     mapped back through the gate's composition to a residual.
 
     ``response`` is the fraction of a set-point step that the pose shows ``lead`` steps later, per axis
-    (x, y, z, then rotations about x, y, z): by default the step response of the low-gain env
-    (``docs/learners.md``); ``"estimate"`` (for either) fits them to the learner's own episodes after each
-    one (:mod:`~torchrl_residual.training.response`). Each gain is at most ``max_gain``.
+    (x, y, z, then rotations about x, y, z). By default (``"estimate"``) both are fitted to the learner's own
+    episodes after each one (:mod:`~torchrl_residual.training.response`), so another piece, board place or
+    env needs no measurement first; numbers fix them instead (the step-response tool's on the default task:
+    ``lead=5``, ``response=[0.24, 0.57, 0.49, 0.1, 0.17, 0.17]``, ``docs/learners.md``). Each gain is at most
+    ``max_gain``.
     """
 
     reference: str = one_of("interest_goal", ("interest_goal", "ee_goal", "ee_nominal"))
-    lead: Any = 5  # d: steps between a set-point change and the error it answers, or "estimate"
+    lead: Any = "estimate"  # d: steps between a set-point change and the error it answers, or a number
     gain: float = bounded(1.0, gt=0.0)  # L: 1 is a full Newton step
-    response: Any = field(default_factory=lambda: [0.24, 0.57, 0.49, 0.1, 0.17, 0.17])  # or "estimate"
+    response: Any = "estimate"  # r(d) per axis, or 6 numbers (the step response tool's)
     max_gain: float = bounded(10.0, gt=0.0)  # the largest G per axis (an axis the set-point barely moves)
     keep_episodes: int = bounded(60, ge=1)  # the targets of the last N episodes are regressed on
     # from_reward: the interest object's unobserved offset (a grasp error) fit to the rewards | none
