@@ -125,8 +125,9 @@ class SACLearner:
     sum (they depend on disjoint parameters), one Adam step, the Polyak update of the target critics.
 
     ``cfg.compile`` runs the loss's forward through ``torch.compile`` (``benchmarks/sac_update.py``: on one
-    CPU thread an update in 5.23 ms against 8.47 eager, 1.16 times the plain PyTorch update; compiling takes
-    18-53 s at the first updates). The losses are eager PyTorch's to float rounding with TorchInductor's
+    CPU thread an update in 2.53 ms against 3.47 eager, 1.36 times the plain PyTorch update, on the VM's
+    current host; 5.23 against 8.47 ms, 1.16 times, on the earlier one; compiling takes 12-53 s at the first
+    updates). The losses are eager PyTorch's to float rounding with TorchInductor's
     ``fallback_random`` (``tests/test_sac_compile.py``); without it the compiled graph draws its own random
     numbers, so a compiled run is another draw of the same seed.
 
