@@ -74,3 +74,28 @@ def test_sac_updates_equal_those_with_tensordictmodule(monkeypatch):
     assert fast_state.keys() == plain_state.keys()
     for key in fast_state:
         assert torch.equal(fast_state[key], plain_state[key]), key
+
+
+def test_foreach_soft_update_equals_torchrls_soft_update_bit_for_bit():
+    from torchrl.objectives import SoftUpdate
+
+    spec = Bounded(-1.0, 1.0, shape=(6,))
+    losses = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        losses.append(sac.make_loss(SACConfig(), *sac.make_sac_modules(SACConfig(), 8, spec))[0])
+    plain, fast = SoftUpdate(losses[0], tau=0.005), sac.ForeachSoftUpdate(losses[1], tau=0.005)
+    for step in range(3):
+        for loss in losses:  # the same move of the critics, away from their targets
+            torch.manual_seed(10 + step)
+            with torch.no_grad():
+                for p in loss.qvalue_network_params.values(True, True):
+                    p.add_(torch.randn_like(p))
+        plain.step()
+        fast.step()
+    targets = [dict(loss.target_qvalue_network_params.items(True, True)) for loss in losses]
+    assert targets[0].keys() == targets[1].keys() and len(targets[0]) == 6  # 3 layers, 2 critics stacked
+    for key, value in targets[0].items():
+        assert torch.equal(value, targets[1][key]), key
+    source = dict(losses[0].qvalue_network_params.items(True, True))
+    assert not any(torch.equal(v, source[k]) for k, v in targets[0].items())  # the targets lag their sources

@@ -17,7 +17,7 @@ optimised by one Adam at ``3e-4`` (Adam's step is per parameter, so this is the 
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor
 from torch import nn
 from torchrl.data import Bounded, Composite, TensorSpec
@@ -29,7 +29,7 @@ from .modules import TensorModule
 from .replay import make_replay_buffer, prepare_for_replay
 from .targets import DirectionalTargets
 
-__all__ = ["make_sac_modules", "make_loss", "SACLearner", "SACDirectionalLearner"]
+__all__ = ["make_sac_modules", "make_loss", "ForeachSoftUpdate", "SACLearner", "SACDirectionalLearner"]
 
 #: Lower bound of the policy's standard deviation (before the tanh).
 SCALE_LB = 1e-4
@@ -96,6 +96,28 @@ def make_sac_modules(
     return actor, qvalue
 
 
+class ForeachSoftUpdate(SoftUpdate):
+    """TorchRL's :class:`~torchrl.objectives.SoftUpdate` (Polyak averaging, ``target <- lerp(target, source,
+    tau)``) as one multi-tensor ``torch._foreach_lerp_`` over every target parameter: the same values, bit for
+    bit (``tests/test_sac.py``), without the per-module TensorDict ``lerp_`` (``benchmarks/sac_update.py``:
+    0.04 against 0.15 ms a step on one CPU thread)."""
+
+    def step(self) -> None:
+        if not self.initialized:
+            raise RuntimeError(f"{type(self).__name__} must be initialized (init_()) before calling step()")
+        for name in self._target_names:  # as SoftUpdate.step: the loss module's target properties
+            getattr(self.loss_module, name)
+        sources, targets = [], []
+        for key, source in self._sources.items():
+            target = self._targets.get(f"target_{key}")
+            for leaf in source.keys(True, True):
+                sources.append(source.get(leaf).data)
+                targets.append(target.get(leaf).data)
+        if any(t.requires_grad for t in targets):
+            raise RuntimeError("the target parameter is part of a graph.")
+        torch._foreach_lerp_(targets, sources, 1 - self.eps)
+
+
 def make_loss(cfg: SACConfig, actor: ProbabilisticActor, qvalue: TensorModule) -> tuple[SACLoss, SoftUpdate]:
     """SAC v2 loss with two Q networks and a learned entropy weight, and its Polyak target update.
 
@@ -113,7 +135,7 @@ def make_loss(cfg: SACConfig, actor: ProbabilisticActor, qvalue: TensorModule) -
         delay_qvalue=True,
     )
     loss.make_value_estimator(gamma=cfg.gamma)
-    return loss, SoftUpdate(loss, tau=cfg.tau)
+    return loss, ForeachSoftUpdate(loss, tau=cfg.tau)
 
 
 class SACLearner:
@@ -124,12 +146,12 @@ class SACLearner:
     are collected, makes ``cfg.updates_per_frame`` SAC updates per new frame: losses, one backward of their
     sum (they depend on disjoint parameters), one Adam step, the Polyak update of the target critics.
 
-    ``cfg.compile`` runs the loss's forward through ``torch.compile`` (``benchmarks/sac_update.py``: on one
-    CPU thread an update in 2.53 ms against 3.47 eager, 1.36 times the plain PyTorch update, on the VM's
-    current host; 5.23 against 8.47 ms, 1.16 times, on the earlier one; compiling takes 12-53 s at the first
-    updates). The losses are eager PyTorch's to float rounding with TorchInductor's
-    ``fallback_random`` (``tests/test_sac_compile.py``); without it the compiled graph draws its own random
-    numbers, so a compiled run is another draw of the same seed.
+    ``cfg.compile`` runs the loss's forward through ``torch.compile`` and steps the fused Adam
+    (``benchmarks/sac_update.py``: on one CPU thread an update in 2.27 ms against 3.47 eager, 1.20 times the
+    plain PyTorch update, on the VM's current host; compiling takes 12-53 s at the first updates). The
+    losses are eager PyTorch's to float rounding with TorchInductor's ``fallback_random``
+    (``tests/test_sac_compile.py``); without it the compiled graph draws its own random numbers, so a
+    compiled run is another draw of the same seed.
 
     Args:
         cfg: the SAC config.
@@ -158,10 +180,16 @@ class SACLearner:
         self.init_random_frames = cfg.init_random_frames
         self.loss, self.target_updater = make_loss(cfg, self.actor, self.qvalue)
         self.loss.to(self.device)  # log alpha and the target entropy; the networks are there already
-        # the same loss module, its forward compiled by TorchInductor (the parameters are the module's)
-        self._loss_forward = torch.compile(self.loss) if cfg.compile else self.loss
-        # foreach: the multi-tensor Adam, the same update (bit for bit) with less per-step overhead on the CPU
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr, foreach=True)
+        # the same loss module, its forward compiled by TorchInductor (the parameters are the module's); the
+        # compiled graph takes and returns plain dicts of tensors, whose guards cost less than a TensorDict's,
+        # and calls its kernels from C++ (cpp_wrapper) instead of a generated Python function
+        self._compiled_losses = (
+            torch.compile(self._losses, options={"cpp_wrapper": True}) if cfg.compile else None
+        )
+        # foreach: the multi-tensor Adam, the same update (bit for bit) with less per-step overhead on the
+        # CPU; compiled, the fused Adam (one kernel; a compiled run is another draw of the seed already)
+        fast = {"fused": True} if cfg.compile else {"foreach": True}
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=cfg.lr, **fast)
         self.replay = make_replay_buffer(cfg.batch_size, cfg.buffer_size, device=self.device)
         self.updates = 0
 
@@ -169,9 +197,17 @@ class SACLearner:
         """A term added to the actor's loss (none for the paper's SAC)."""
         return None
 
+    def _losses(self, transitions: dict) -> dict[str, torch.Tensor]:
+        """``SACLoss``'s output for a replay batch given as a nested dict of tensors (the compiled path)."""
+        batch = TensorDict(transitions, batch_size=transitions["observation"].shape[:1])
+        return dict(self.loss(batch).items())
+
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One SAC update on a replay batch; returns the detached losses, ``alpha`` and ``entropy``."""
-        out = self._loss_forward(batch)
+        if self._compiled_losses is None:
+            out = self.loss(batch)
+        else:
+            out = TensorDict(self._compiled_losses(batch.to_dict()), batch_size=[])
         total = out["loss_qvalue"] + out["loss_actor"] + out["loss_alpha"]
         extra = self.actor_loss_extra()
         if extra is not None:
