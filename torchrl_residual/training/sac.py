@@ -97,10 +97,10 @@ def make_sac_modules(
 
 
 class ForeachSoftUpdate(SoftUpdate):
-    """TorchRL's :class:`~torchrl.objectives.SoftUpdate` (Polyak averaging, ``target <- lerp(target, source,
-    tau)``) as one multi-tensor ``torch._foreach_lerp_`` over every target parameter: the same values, bit for
-    bit (``tests/test_sac.py``), without the per-module TensorDict ``lerp_`` (``benchmarks/sac_update.py``:
-    0.04 against 0.15 ms a step on one CPU thread)."""
+    """TorchRL's :class:`~torchrl.objectives.SoftUpdate` (Polyak averaging, ``target <- lerp(target,
+    source, tau)``) as one multi-tensor ``torch._foreach_lerp_`` over every target parameter: the same values,
+    bit for bit (``tests/test_modules.py``), without the per-module TensorDict ``lerp_``
+    (``benchmarks/sac_update.py``: 0.04 against 0.15 ms a step on one CPU thread)."""
 
     def step(self) -> None:
         if not self.initialized:
@@ -111,10 +111,11 @@ class ForeachSoftUpdate(SoftUpdate):
         for key, source in self._sources.items():
             target = self._targets.get(f"target_{key}")
             for leaf in source.keys(True, True):
+                value = target.get(leaf)
+                if value.requires_grad:  # as SoftUpdate: a target is never trained
+                    raise RuntimeError("the target parameter is part of a graph.")
                 sources.append(source.get(leaf).data)
-                targets.append(target.get(leaf).data)
-        if any(t.requires_grad for t in targets):
-            raise RuntimeError("the target parameter is part of a graph.")
+                targets.append(value.data)
         torch._foreach_lerp_(targets, sources, 1 - self.eps)
 
 
