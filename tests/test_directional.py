@@ -113,8 +113,8 @@ def test_the_error_is_the_interest_objects_to_its_goal_or_the_end_effectors():
     )
     goal, ee_goal = _pose([0, 0, 0]), _pose([0, 0, 0.08])
 
-    def error(reference):
-        cfg = TargetConfig(reference=reference, interest_offset="none")
+    def error(reference, follow_nominal=()):
+        cfg = TargetConfig(reference=reference, interest_offset="none", follow_nominal=list(follow_nominal))
         return DirectionalTargets(cfg, MAX_DELTA, goal, ee_goal).episode_error(episode)
 
     torch.testing.assert_close(
@@ -126,6 +126,15 @@ def test_the_error_is_the_interest_objects_to_its_goal_or_the_end_effectors():
     torch.testing.assert_close(
         error("ee_nominal")[:, :3], torch.tensor([[-0.003, 0, -0.02], [-0.001, 0, -0.02]])
     )
+    # the default: z aims at the nominal's height (its descent), x and y at the goal
+    assert TargetConfig().follow_nominal == ["z"]
+    torch.testing.assert_close(
+        error("interest_goal", ["z"])[:, :3], torch.tensor([[-0.003, 0, -0.02], [-0.001, 0, -0.02]])
+    )
+    torch.testing.assert_close(
+        error("ee_goal", ["x", "z"])[:, :3], torch.tensor([[-0.003, 0, -0.02], [-0.001, 0, -0.02]])
+    )
+    torch.testing.assert_close(error("interest_goal", ["z"])[:, 3:], error("interest_goal")[:, 3:])
     store = DirectionalTargets(
         TargetConfig(gain=0.5, response=[0.25, 0.5, 1, 1, 1, 1], interest_offset="none"),
         MAX_DELTA,
@@ -135,7 +144,7 @@ def test_the_error_is_the_interest_objects_to_its_goal_or_the_end_effectors():
     torch.testing.assert_close(store.gain, torch.tensor([2.0, 1.0, 0.5, 0.5, 0.5, 0.5]))  # G = L / response
     # with an estimated offset the error is the corrected pose's: 1 mm further along x, yawed 90 degrees
     store = DirectionalTargets(
-        TargetConfig(), MAX_DELTA, goal, ee_goal, reward_model=lambda pose: pose[..., 0]
+        TargetConfig(follow_nominal=[]), MAX_DELTA, goal, ee_goal, reward_model=lambda pose: pose[..., 0]
     )
     store.offset = torch.tensor([0.001, 0.0, 0.0, 0.0, 0.0, math.pi / 2])
     corrected = store.episode_error(episode)
@@ -320,6 +329,8 @@ def test_resume_continues_the_learner_and_its_targets(tmp_path):
         ("agent.target.reference=goal", "agent.target.reference"),
         ("agent.target.keep_episodes=0", "agent.target.keep_episodes"),
         ("agent.target.interest_offset=yes", "agent.target.interest_offset"),
+        ("agent.target.follow_nominal=[w]", "agent.target.follow_nominal"),
+        ("agent.target.follow_nominal=[z,z]", "agent.target.follow_nominal"),
         ("agent.noise=-0.1", "agent.noise"),
         ("agent.hidden=[]", "agent.hidden"),
         ("agent.lr=0", "agent.lr"),

@@ -11,6 +11,7 @@ agent:
   average: 0.3              # the evaluated policy's weights move this far towards each refit
   target:
     reference: interest_goal  # interest_goal | ee_goal | ee_nominal: whose error, to what
+    follow_nominal: [z]       # axes aimed at the nominal pose instead of the reference (z: the descent) | []
     lead: estimate          # d: steps between a set-point change and the error it answers | an integer
     gain: 1.0               # L: G = L / response, a full Newton step through the measured response
     response: estimate      # r(d) per axis, fitted to the learner's episodes (training/response.py) | 6 numbers

@@ -18,6 +18,7 @@ agent:
                             # quarter of the learning time (docs/learners.md)
   target:
     reference: interest_goal
+    follow_nominal: [z]     # axes aimed at the nominal pose instead: z keeps the demonstrations' descent timing
     lead: estimate          # d: steps between a set-point change and the error it answers | an integer
     gain: 1.0
     response: estimate      # r(d) per axis, fitted to the learner's episodes (training/response.py) | 6 numbers

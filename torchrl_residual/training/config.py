@@ -36,10 +36,14 @@ __all__ = [
     "DirectionalConfig",
     "SACDirectionalConfig",
     "AGENT_CONFIGS",
+    "POSE_AXES",
     "bounded",
     "one_of",
     "to_dict",
 ]
+
+#: The axes of a pose error, of a residual and of the controller's response: position, then rotation vector.
+POSE_AXES = ("x", "y", "z", "rx", "ry", "rz")
 
 
 def bounded(default: Any, *, gt: float | None = None, ge: float | None = None, lt: float | None = None,
@@ -262,6 +266,9 @@ class TargetConfig:
     """
 
     reference: str = one_of("interest_goal", ("interest_goal", "ee_goal", "ee_nominal"))
+    # axes whose error is the end-effector's to the nominal pose instead of to the reference: the
+    # demonstrations' timing along them (z: the descent); the others aim at the reference
+    follow_nominal: list[str] = field(default_factory=lambda: ["z"])
     lead: Any = "estimate"  # d: steps between a set-point change and the error it answers, or a number
     gain: float = bounded(1.0, gt=0.0)  # L: 1 is a full Newton step
     response: Any = "estimate"  # r(d) per axis, or 6 numbers (the step response tool's)
@@ -280,6 +287,9 @@ class TargetConfig:
         d = self.lead
         if d != "estimate" and (isinstance(d, bool) or not isinstance(d, int) or d < 0):
             return [("lead", f"expected 'estimate' or an integer >= 0, got {d!r}")]
+        axes = list(self.follow_nominal)
+        if any(a not in POSE_AXES for a in axes) or len(set(axes)) != len(axes):
+            return [("follow_nominal", f"expected distinct axes of {list(POSE_AXES)}, got {axes!r}")]
         if self.interest_offset == "from_reward" and self.reference != "interest_goal":
             return [("interest_offset", f"'from_reward' corrects the interest pose: needs reference="
                      f"interest_goal, got {self.reference!r}")]  # fmt: skip

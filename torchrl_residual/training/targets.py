@@ -11,8 +11,10 @@ moved by the pose error :math:`e_{t+d}` that remained :math:`d` steps later (the
     s^*_{p,t} = s_{p,t} + L_p\, e_{p,t+d}, \qquad s^*_{q,t} = \exp(L_r\, e_{r,t+d}) \circ s_{q,t},
     \qquad e_{t+d} = (r_p - c_p,\; r_q \ominus c_q)_{t+d},
 
-with :math:`c` the end-effector pose and :math:`r` the reference (the nominal pose or the goal), mapped
-back through the gate's composition (:class:`~torchrl_residual.transforms.PoseComposition`,
+with :math:`c` the end-effector pose and :math:`r` the reference (the nominal pose or the goal; on the
+axes of ``follow_nominal``, z by default, the nominal pose :math:`n` always: the descent keeps the
+demonstrations' timing, which leaves the lateral correction its time before the piece reaches the pocket),
+mapped back through the gate's composition (:class:`~torchrl_residual.transforms.PoseComposition`,
 :math:`p = c_p + \alpha (n_p - c_p) + \beta \Delta p`, :math:`q = \exp(\beta \Delta\nu) \circ
 \mathrm{slerp}(c_q, n_q, \alpha)`) at the step's own :math:`c_t, n_t, \alpha_t, \beta_t`. Where
 :math:`\alpha = 1` this is :math:`a^* = a + L e / (\beta \Delta_{max})`; where :math:`\alpha = 0` (the
@@ -42,7 +44,7 @@ from torchrl_residual.geometry import (
 )
 
 from .checkpoint import tensordict_from_plain, tensordict_to_plain
-from .config import TargetConfig
+from .config import POSE_AXES, TargetConfig
 from .offset import fit_interest_offset, offset_pose
 from .response import estimate_response, response_lead, response_statistics
 
@@ -57,8 +59,6 @@ _EPISODE_KEYS = (
     *_POSES,
     *(("next", k) for k in (*_POSES, "env_action", "done")),
 )
-#: The axes of a pose error and of the response: position, then rotation vector.
-_AXES = ("x", "y", "z", "rx", "ry", "rz")
 #: What the interest object's offset is estimated from (``interest_offset="from_reward"``).
 _REWARD_KEYS = (("next", "reward"), ("next", "unstable"))
 
@@ -148,6 +148,7 @@ class DirectionalTargets:
         reward_model=None,
     ):  # fmt: skip
         self.cfg, self.max_delta, self.goal, self.ee_goal = cfg, max_delta, goal, ee_goal
+        self.follow_nominal = [POSE_AXES.index(a) for a in cfg.follow_nominal]  # indices of [6]
         self.estimate_response = cfg.response == "estimate" or cfg.lead == "estimate"
         # r(d) [6] and d: fixed, or None until the first fit
         fixed = cfg.response != "estimate"
@@ -170,7 +171,8 @@ class DirectionalTargets:
         self.replay: TensorDictReplayBuffer | None = None  # the kept episodes' targets, refilled per episode
 
     def episode_error(self, episode: TensorDictBase) -> torch.Tensor:
-        """The pose error to the configured reference ``[T + 1, 6]`` of one finished episode ``[T]``."""
+        """The pose error to the configured reference ``[T + 1, 6]`` of one finished episode ``[T]``; on the
+        axes of ``cfg.follow_nominal`` the end-effector's to the nominal pose."""
 
         def poses(key):  # [T + 1, 7]: before each step, and after the last
             return torch.cat([episode[key], episode["next", key][-1:]])
@@ -185,7 +187,10 @@ class DirectionalTargets:
             ee = poses("ee_pose")
             error = pose_error(self.ee_goal.expand_as(ee), ee)
         else:
-            error = pose_error(poses("nominal_pose"), poses("ee_pose"))
+            return pose_error(poses("nominal_pose"), poses("ee_pose"))
+        if self.follow_nominal:  # these axes aim at the nominal's pose instead (its timing along them)
+            nominal = pose_error(poses("nominal_pose"), poses("ee_pose"))  # [T + 1, 6]
+            error[:, self.follow_nominal] = nominal[:, self.follow_nominal]
         return error
 
     @property
@@ -291,7 +296,7 @@ class DirectionalTargets:
             out.update({f"offset_r{axis}_deg": float(v) for axis, v in zip("xyz", nu)})
             out["offset_fit_rms"] = self.offset_rms
         if self.estimate_response and self.ready:
-            out.update({f"response_{axis}": float(v) for axis, v in zip(_AXES, self.response)})
+            out.update({f"response_{axis}": float(v) for axis, v in zip(POSE_AXES, self.response)})
             out["lead"] = float(self.lead)
         return out
 
