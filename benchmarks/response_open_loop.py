@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
 import torch
 
@@ -24,31 +23,23 @@ from torchrl_residual.training.response import HORIZON
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--t0", type=at_least(0), default=39, help="the set-point's step (gate opening)")
-    parser.add_argument("--lead", type=at_least(1), default=6, help="the row compared, r(lead)")
-    parser.add_argument("--starts", type=at_least(1), default=10, help="seeded starts 3000, 3001, ...")
-    parser.add_argument("--u", type=float, default=0.5, help="the step, in units of the residual range")
-    parser.add_argument("overrides", nargs="*", help="Hydra overrides of conf/config.yaml")
-    args = parser.parse_args(argv)
-    if not 0 < args.u <= 1:
-        parser.error(f"--u: expected a step in (0, 1], got {args.u}")
-    if args.lead > HORIZON:
-        parser.error(f"--lead: expected at most the fit's horizon {HORIZON}, got {args.lead}")
-    from hydra import compose, initialize_config_dir
     from tensordict.nn import TensorDictModule
 
-    from torchrl_residual.diagnostics.step_response import _Step, step_response
-    from torchrl_residual.training.envs import fit_nominal, make_training_env, residual_range
+    from torchrl_residual.diagnostics.step_response import (
+        _Step,
+        add_step_arguments,
+        response_env,
+        step_response,
+    )
     from torchrl_residual.training.response import estimate_response, response_statistics
-    from torchrl_residual.training.validation import validate_config
 
-    conf = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "conf"))
-    with initialize_config_dir(config_dir=conf, version_base="1.3"):
-        cfg = compose("config", overrides=["logger=none", "adaptation=always", *args.overrides])
-    cfg = validate_config(cfg)
-    torch.set_num_threads(cfg.num_threads)
-    env = make_training_env(cfg, fit_nominal(cfg), seed=3000)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lead", type=at_least(1), default=6, help="the row compared, r(lead)")
+    add_step_arguments(parser, t0=39, starts=10)
+    args = parser.parse_args(argv)
+    if args.lead > HORIZON:
+        parser.error(f"--lead: expected at most the fit's horizon {HORIZON}, got {args.lead}")
+    _, env, max_delta = response_env(args, parser)
     seeds = range(3000, 3000 + args.starts)
     statistics = []
     with torch.no_grad():
@@ -63,7 +54,7 @@ def main(argv: list[str] | None = None) -> dict:
                     rollout["stepped"] = (torch.arange(rollout.shape[0]) >= args.t0).float().unsqueeze(-1)
                     statistics.append(response_statistics(rollout, beta_key="stepped"))
         fit = estimate_response(statistics)[args.lead - 1]  # r(d) is row d - 1
-        tool = step_response(env, residual_range(cfg.residual), seeds, args.t0, args.u)[args.lead]
+        tool = step_response(env, max_delta, seeds, args.t0, args.u)[args.lead]
     env.close(raise_if_closed=False)
     out = {
         "t0": args.t0,

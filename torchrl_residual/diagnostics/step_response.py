@@ -28,7 +28,7 @@ from torch import nn
 from torchrl_residual.argtypes import at_least
 from torchrl_residual.geometry import quat_difference
 
-__all__ = ["step_response", "main"]
+__all__ = ["step_response", "add_step_arguments", "response_env", "main"]
 
 
 class _Step(nn.Module):
@@ -79,16 +79,17 @@ def step_response(env, max_delta: torch.Tensor, seeds, t0: int = 15, u: float = 
     return torch.stack(curves).mean(0)
 
 
-def main(argv: list[str] | None = None) -> dict:
-    import json
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--lead", type=at_least(0), default=5, help="the row printed as 'response'")
-    parser.add_argument("--t0", type=at_least(0), default=15, help="the step the set-point steps at")
-    parser.add_argument("--starts", type=at_least(1), default=3, help="seeded starts 3000, 3001, ...")
+def add_step_arguments(parser: argparse.ArgumentParser, t0: int = 15, starts: int = 3) -> None:
+    """The step's arguments (``--t0``, ``--starts``, ``--u``) and the Hydra overrides."""
+    parser.add_argument("--t0", type=at_least(0), default=t0, help="the step the set-point steps at")
+    parser.add_argument("--starts", type=at_least(1), default=starts, help="seeded starts 3000, 3001, ...")
     parser.add_argument("--u", type=float, default=0.5, help="the step, in units of the residual range")
     parser.add_argument("overrides", nargs="*", help="Hydra overrides of conf/config.yaml")
-    args = parser.parse_args(argv)
+
+
+def response_env(args: argparse.Namespace, parser: argparse.ArgumentParser):
+    """The validated config, the residual env with the always-on gate (seed 3000) and the residual's range
+    ``[6]`` for the parsed :func:`add_step_arguments`; usage errors go to ``parser``."""
     if not 0 < args.u <= 1:
         parser.error(f"--u: expected a step in (0, 1], got {args.u}")
     from hydra import compose, initialize_config_dir
@@ -104,8 +105,17 @@ def main(argv: list[str] | None = None) -> dict:
     except ValueError as err:
         parser.error(str(err))
     torch.set_num_threads(cfg.num_threads)
-    env = make_training_env(cfg, fit_nominal(cfg), seed=3000)
-    max_delta = residual_range(cfg.residual)
+    return cfg, make_training_env(cfg, fit_nominal(cfg), seed=3000), residual_range(cfg.residual)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    import json
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--lead", type=at_least(0), default=5, help="the row printed as 'response'")
+    add_step_arguments(parser)
+    args = parser.parse_args(argv)
+    _, env, max_delta = response_env(args, parser)
     with torch.no_grad():
         try:
             curve = step_response(env, max_delta, range(3000, 3000 + args.starts), args.t0, args.u)
