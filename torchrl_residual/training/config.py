@@ -255,7 +255,9 @@ class TargetConfig:
     """The directional target of a step (:func:`~torchrl_residual.training.directional.directional_target`):
     the set-point the env received, moved by ``G e``, the pose error to ``reference`` ``lead`` steps later
     times the gains ``G = gain / response`` (a damped Newton step through the controller's measured response),
-    mapped back through the gate's composition to a residual.
+    mapped back through the gate's composition to a residual. On the axes of ``follow_nominal`` (z by default)
+    the error is the end-effector's to the nominal pose instead, so that the descent keeps the demonstrations'
+    timing (``docs/learners.md``).
 
     ``response`` is the fraction of a set-point step that the pose shows ``lead`` steps later, per axis
     (x, y, z, then rotations about x, y, z). By default (``"estimate"``) both are fitted to the learner's own
