@@ -19,7 +19,7 @@ import io
 import json
 from pathlib import Path
 
-AXES = ("x", "y", "z", "rx", "ry", "rz")
+from torchrl_residual.training.config import POSE_AXES
 
 
 def last_estimate(run: Path) -> tuple[list[float], int]:
@@ -28,7 +28,7 @@ def last_estimate(run: Path) -> tuple[list[float], int]:
     if not rows:
         raise SystemExit(f"{run}: no train/response_* in metrics.csv (a run with response=estimate)")
     last = rows[-1]
-    return [float(last[f"train/response_{a}"]) for a in AXES], int(float(last["train/lead"]))
+    return [float(last[f"train/response_{a}"]) for a in POSE_AXES], int(float(last["train/lead"]))
 
 
 def main(argv: list[str] | None = None) -> list[dict]:

@@ -4,7 +4,7 @@ The learner fits the response to its own episodes (``training/response.py``), wh
 residual answers the state. This runs the fit on the step-response tool's own rollouts instead (from each
 seeded start, a held step of ``±u`` on one axis at a time from step ``t0``, the always-on gate; the rows are
 the first ``K`` steps from ``t0``, as the learner's are its first ``K`` gated steps) and prints one JSON line
-with the fit's row ``r(lead)``, the tool's row for the same rollouts and their relative difference per axis.
+with the fit's row ``r(lead)``, the tool's row from the same rollouts and their relative difference per axis.
 Where the two agree, the fit is right on open-loop data, and a difference on the learner's episodes
 (``benchmarks/response_estimate.py``) comes from the closed loop.
 
@@ -23,13 +23,11 @@ from torchrl_residual.training.response import HORIZON
 
 
 def main(argv: list[str] | None = None) -> dict:
-    from tensordict.nn import TensorDictModule
-
     from torchrl_residual.diagnostics.step_response import (
-        _Step,
         add_step_arguments,
         response_env,
-        step_response,
+        step_curve,
+        step_rollouts,
     )
     from torchrl_residual.training.response import estimate_response, response_statistics
 
@@ -40,21 +38,20 @@ def main(argv: list[str] | None = None) -> dict:
     if args.lead > HORIZON:
         parser.error(f"--lead: expected at most the fit's horizon {HORIZON}, got {args.lead}")
     _, env, max_delta = response_env(args, parser)
-    seeds = range(3000, 3000 + args.starts)
-    statistics = []
     with torch.no_grad():
-        for seed in seeds:
-            for axis in range(6):
-                for sign in (1.0, -1.0):
-                    step = _Step(axis, sign * args.u, args.t0)
-                    policy = TensorDictModule(step, ["observation", "step_count"], ["action"])
-                    env.set_seed(seed)
-                    rollout = env.rollout(args.t0 + HORIZON + 5, policy, break_when_any_done=False)
-                    # the fit's rows: the first K steps from t0, as the gated steps of a learner's episode
-                    rollout["stepped"] = (torch.arange(rollout.shape[0]) >= args.t0).float().unsqueeze(-1)
-                    statistics.append(response_statistics(rollout, beta_key="stepped"))
+        try:
+            horizon, rollouts = step_rollouts(env, range(3000, 3000 + args.starts), args.t0, args.u)
+        except ValueError as err:
+            parser.error(str(err))
+        statistics = []
+        for (_, axis, _), rollout in rollouts.items():
+            if axis is None:  # the tool's reference; the fit takes the stepped rollouts
+                continue
+            # the fit's rows: the first K steps from t0, as the gated steps of a learner's episode
+            rollout["stepped"] = (torch.arange(rollout.shape[0]) >= args.t0).float().unsqueeze(-1)
+            statistics.append(response_statistics(rollout, beta_key="stepped"))
         fit = estimate_response(statistics)[args.lead - 1]  # r(d) is row d - 1
-        tool = step_response(env, max_delta, seeds, args.t0, args.u)[args.lead]
+        tool = step_curve(rollouts, max_delta, args.t0, args.u, horizon)[args.lead]
     env.close(raise_if_closed=False)
     out = {
         "t0": args.t0,

@@ -28,7 +28,7 @@ from torch import nn
 from torchrl_residual.argtypes import at_least
 from torchrl_residual.geometry import quat_difference
 
-__all__ = ["step_response", "add_step_arguments", "response_env", "main"]
+__all__ = ["step_response", "step_rollouts", "step_curve", "add_step_arguments", "response_env", "main"]
 
 
 class _Step(nn.Module):
@@ -45,38 +45,53 @@ class _Step(nn.Module):
         return action
 
 
-def _pose_path(env, policy, seed: int, steps: int) -> torch.Tensor:
+def _pose_path(rollout) -> torch.Tensor:
     """The end-effector's position and rotation vector relative to its first orientation ``[T, 6]``."""
-    env.set_seed(seed)
-    rollout = env.rollout(steps, policy, break_when_any_done=False)
     ee = rollout["next", "ee_pose"]  # [T, 7]
     rotation = quat_difference(ee[:, 3:], ee[:1, 3:].expand_as(ee[:, 3:]))  # [T, 3]
     return torch.cat([ee[:, :3], rotation], -1)
+
+
+def step_rollouts(env, seeds, t0: int = 15, u: float = 0.5, horizon: int = 25) -> tuple[int, dict]:
+    """The rollouts the step response is measured from: from each seeded start, the zero residual (key
+    ``(seed, None, 0.0)``) and ``±u`` on each axis from step ``t0`` on (``(seed, axis, sign)``), each
+    ``t0 + horizon`` steps; returns the horizon, cut where the episode ends, and the rollouts."""
+    from torchrl_residual.training.evaluation import episode_limit
+
+    horizon = min(horizon, episode_limit(env) - t0)
+    if horizon < 2:
+        raise ValueError(f"t0: the step at {t0} leaves no steps before the episode's end")
+    rollouts = {}
+    for seed in seeds:
+        for axis, sign in [(None, 0.0)] + [(a, s) for s in (1.0, -1.0) for a in range(6)]:
+            step = TensorDictModule(_Step(axis, sign * u, t0), ["observation", "step_count"], ["action"])
+            env.set_seed(seed)
+            rollouts[seed, axis, sign] = env.rollout(t0 + horizon, step, break_when_any_done=False)
+    return horizon, rollouts
+
+
+def step_curve(rollouts: dict, max_delta: torch.Tensor, t0: int, u: float, horizon: int) -> torch.Tensor:
+    """The mean response ``[horizon, 6]`` of :func:`step_rollouts`' rollouts: row ``k`` is the fraction of
+    the set-point step on each axis that the pose shows ``k`` steps after it."""
+    curves = []
+    for seed in dict.fromkeys(seed for seed, _, _ in rollouts):
+        base = _pose_path(rollouts[seed, None, 0.0])  # [T, 6]
+        for sign in (1.0, -1.0):
+            curve = torch.zeros(horizon, 6)
+            for axis in range(6):
+                moved = _pose_path(rollouts[seed, axis, sign])
+                # the pose after step t0 + k - 1 is the k-th after the step: k = 0 is the step's own start
+                curve[1:, axis] = (moved - base)[t0 : t0 + horizon - 1, axis] / (sign * u * max_delta[axis])
+            curves.append(curve)
+    return torch.stack(curves).mean(0)
 
 
 def step_response(env, max_delta: torch.Tensor, seeds, t0: int = 15, u: float = 0.5, horizon: int = 25):
     """The mean response ``[horizon, 6]`` of ``env`` (a residual env with the always-on gate): row ``k``
     is the fraction of a set-point step on each axis that the pose shows ``k`` steps after it. The horizon
     is cut where the episode ends."""
-    from torchrl_residual.training.evaluation import episode_limit
-
-    horizon = min(horizon, episode_limit(env) - t0)
-    if horizon < 2:
-        raise ValueError(f"t0: the step at {t0} leaves no steps before the episode's end")
-    steps = t0 + horizon
-    curves = []
-    for seed in seeds:
-        zero = TensorDictModule(_Step(None, 0.0, t0), ["observation", "step_count"], ["action"])
-        base = _pose_path(env, zero, seed, steps)  # [T, 6]
-        for sign in (1.0, -1.0):
-            curve = torch.zeros(horizon, 6)
-            for axis in range(6):
-                step = TensorDictModule(_Step(axis, sign * u, t0), ["observation", "step_count"], ["action"])
-                moved = _pose_path(env, step, seed, steps)
-                # the pose after step t0 + k - 1 is the k-th after the step: k = 0 is the step's own start
-                curve[1:, axis] = (moved - base)[t0 : t0 + horizon - 1, axis] / (sign * u * max_delta[axis])
-            curves.append(curve)
-    return torch.stack(curves).mean(0)
+    horizon, rollouts = step_rollouts(env, seeds, t0, u, horizon)
+    return step_curve(rollouts, max_delta, t0, u, horizon)
 
 
 def add_step_arguments(parser: argparse.ArgumentParser, t0: int = 15, starts: int = 3) -> None:
